@@ -1,0 +1,84 @@
+"""Environment throughput: env steps/s of jit(lax.scan(vmap(step))).
+
+    python benchmarks/bench_env.py [--envs 1 256 1024 8192] [--modes none imm] [--steps 200] [--repeats 5]
+
+Each measurement is one jitted call that resets ``n`` envs and runs ``steps``
+vmapped steps under lax.scan with random actions (biased forward); the figure
+is the median over ``repeats`` calls after a warm-up (compile) call. There is no
+auto-reset: an episode that ends stays frozen but is still computed, as it is
+inside a training batch. Saves benchmarks/results/bench_env.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+import dronegates_jax as dg  # noqa: E402
+from benchmarks._common import machine, save_json  # noqa: E402
+
+
+def make_run(n: int, steps: int, params: dg.EnvParams):
+    def run(key, params):
+        obs, state = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(key, n), params)
+
+        def body(state, k):
+            ka, ks = jax.random.split(k)
+            action = jax.random.uniform(ka, (n, 3), minval=-1.0, maxval=1.0) + jnp.array([0.5, 0.0, 0.0])
+            obs, state, reward, done, info = jax.vmap(dg.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(ks, n), state, action, params)
+            return state, reward.sum() + obs.sum()
+
+        state, out = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return out.sum()
+
+    return jax.jit(run)
+
+
+def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
+    params = dg.EnvParams(obs_mode=mode)
+    run = make_run(n, steps, params)
+    t0 = time.perf_counter()
+    run(jax.random.PRNGKey(0), params).block_until_ready()
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        run(jax.random.PRNGKey(i + 1), params).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    return {"num_envs": n, "obs_mode": mode, "steps": steps, "repeats": repeats,
+            "first_call_s": round(compile_s, 3), "median_s": round(med, 5),
+            "steps_per_s": round(n * steps / med), "min_s": round(min(times), 5),
+            "best_steps_per_s": round(n * steps / min(times))}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--envs", type=int, nargs="+", default=[1, 256, 1024, 8192])
+    ap.add_argument("--modes", nargs="+", default=["none", "imm"], choices=dg.OBS_MODES)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    rows = []
+    for mode in args.modes:
+        for n in args.envs:
+            row = measure(n, mode, args.steps, args.repeats)
+            rows.append(row)
+            print(f"{mode:6s} {n:6d} envs: {row['steps_per_s'] / 1e6:8.3f} M steps/s (median), "
+                  f"best {row['best_steps_per_s'] / 1e6:.3f} M, first call {row['first_call_s']:.1f} s", flush=True)
+    path = save_json("bench_env", {"benchmark": "bench_env", "command": "python benchmarks/bench_env.py " + " ".join(argv or sys.argv[1:]),
+                                   "machine": machine(), "results": rows})
+    print(f"saved {path}")
+
+
+if __name__ == "__main__":
+    main()

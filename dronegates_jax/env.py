@@ -1,0 +1,272 @@
+"""The moving-gate course: reset / step, observation (eq. 16) and reward (eq. 6).
+
+Functional, gymnax-style: ``reset(key, params) -> (obs, state)`` and
+``step(key, state, action, params) -> (obs, state, reward, done, info)``.
+There is no auto-reset here: once ``done``, the state stays terminal and a
+further step returns it unchanged with zero reward (``brax_env`` owns
+auto-reset). ``params`` is an argument of every call, never captured, so a
+speed multiplier can be changed or vmapped without recompiling.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from dronegates_jax import gates as gates_lib
+from dronegates_jax import imm, trajectory
+from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
+from dronegates_jax.params import EnvParams
+
+OBS_SIZE = 18
+"""Length of the observation vector, the same in every observation mode."""
+
+OUTCOMES = ("running", "success", "boundary", "missed_gate", "timeout", "infeasible")
+"""Values of ``info["outcome"]`` / ``state.outcome``, by index."""
+RUNNING, SUCCESS, BOUNDARY, MISSED_GATE, TIMEOUT, INFEASIBLE = range(len(OUTCOMES))
+
+_TINY = 1e-6
+
+
+@struct.dataclass
+class EnvState:
+    """One episode. pos (3,) m; gates: the course; gates_passed, steps int32;
+    path_length m flown so far; filt: the gate filter (None in modes without
+    one); meas (2,) m last valid measurement of the active gate, meas_age steps
+    since it, meas_vel (2,) m/s finite-difference gate velocity; path:
+    smoothness statistics; done/success/crashed/truncated bool and outcome
+    (index into OUTCOMES), sticky once the episode has ended."""
+
+    pos: jax.Array
+    gates: gates_lib.GateState
+    gates_passed: jax.Array
+    steps: jax.Array
+    path_length: jax.Array
+    filt: imm.IMMState | None
+    meas: jax.Array
+    meas_age: jax.Array
+    meas_vel: jax.Array
+    path: trajectory.PathStats
+    done: jax.Array
+    success: jax.Array
+    crashed: jax.Array
+    truncated: jax.Array
+    outcome: jax.Array
+
+
+def _as_jax(params: EnvParams) -> EnvParams:
+    """NumPy leaves -> jax arrays, so params captured in a closure (constants)
+    can be indexed with traced values just like params passed as arguments."""
+    return jax.tree.map(jnp.asarray, params)
+
+
+def filter_config(params: EnvParams) -> imm.IMMConfig | None:
+    """The gate filter the observation mode asks for (None for none / oracle).
+    Its measurement std is floored at 1 mm so that a noiseless sensor keeps the
+    innovation covariance positive definite."""
+    common = dict(meas_std=jnp.maximum(params.meas_noise_std, 1e-3),
+                  init_std=params.imm_init_std, dt=params.dt)
+    if params.obs_mode == "imm":
+        return imm.IMMConfig(transition=params.imm_transition, init_mode_probs=jnp.full(2, 0.5),
+                             process_noise=jnp.stack([params.imm_q_cv, params.imm_q_ca]), **common)
+    if params.obs_mode == "cv":
+        return imm.IMMConfig.cv_only(q=params.imm_q_cv, **common)
+    return None
+
+
+def _measure(key: jax.Array, centre: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """Noisy measurement (2,) of a gate centre and whether it arrived."""
+    # One draw of three uniforms (Box-Muller for the noise, one for dropout):
+    # splitting the key first would double the cost of the step's RNG.
+    u = jax.random.uniform(key, (3,), centre.dtype, minval=jnp.finfo(centre.dtype).tiny)
+    radius = jnp.sqrt(-2.0 * jnp.log(u[0]))
+    noise = radius * jnp.stack([jnp.cos(2 * jnp.pi * u[1]), jnp.sin(2 * jnp.pi * u[1])])
+    return centre + params.meas_noise_std * noise, u[2] >= params.meas_dropout
+
+
+def _target(state: EnvState, params: EnvParams, true: bool) -> jax.Array:
+    """Where the drone is headed (3,) m: the active gate's centre (true or as
+    measured), or, after the last gate, the point straight ahead on x = end_x."""
+    idx = jnp.minimum(state.gates_passed, params.num_gates - 1)
+    yz = state.gates.pos[idx] if true else state.meas
+    gate = jnp.concatenate([params.gate_x[idx][None], yz])
+    end = jnp.concatenate([params.end_x[None], state.pos[1:]])
+    return jnp.where(state.gates_passed >= params.num_gates, end, gate)
+
+
+def horizon(state: EnvState, params: EnvParams) -> jax.Array:
+    """Algorithm 2: t_to_gate = round(distance to the gate / average speed), in
+    steps, capped at max_horizon. Average speed = path length / steps, or the
+    full commanded speed before the first step."""
+    dist = jnp.linalg.norm(_target(state, params, true=False) - state.pos)
+    nominal = jnp.linalg.norm(params.v_max * params.drone_speed_mult)
+    avg = jnp.where(state.steps > 0, state.path_length / jnp.maximum(state.steps, 1) / params.dt, nominal)
+    k = jnp.round(dist / jnp.maximum(avg, _TINY) / params.dt)
+    return jnp.clip(k, 0.0, params.max_horizon)
+
+
+def _crossing_prediction(state: EnvState, params: EnvParams):
+    """The gate centre (y, z) the observation predicts for the crossing time,
+    the true centre then, and the horizon k (steps)."""
+    k = horizon(state, params)
+    idx = jnp.minimum(state.gates_passed, params.num_gates - 1)
+    active = jax.tree.map(lambda a: a[idx], state.gates)
+    truth = gates_lib.rollout_position(active, k, params)
+    lo, hi = gates_lib.bounds(params)
+    if params.obs_mode in ("imm", "cv"):
+        # Gates never leave [lo, hi], so neither may a prediction of one.
+        pred = jnp.clip(imm.predict(state.filt, k, filter_config(params)), lo, hi)
+    elif params.obs_mode == "oracle":
+        pred = truth
+    else:  # none: no prediction, the gate is assumed to stay where it was seen
+        pred = state.meas
+    done_all = state.gates_passed >= params.num_gates
+    pred = jnp.where(done_all, state.pos[1:], pred)
+    truth = jnp.where(done_all, state.pos[1:], truth)
+    return pred, truth, k
+
+
+def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Array) -> jax.Array:
+    """Eq. 16 plus progress, scaled to O(1), shape (OBS_SIZE,):
+
+    [0:3] drone position, [3:6] active gate centre (measured), both mapped from
+    [0, box] to [-1, 1]; [6] distance to the gate / box x; [7] average speed /
+    |v_max| (nominal); [8:10] gate velocity (finite difference of measurements)
+    / nominal gate speed; [10:12] predicted gate centre (y, z) at the crossing
+    time, mapped like positions; [12:15] predicted crossing point minus drone
+    position / box; [15] horizon / max_horizon; [16] gates passed / number of
+    gates; [17] steps / max_steps. After the last gate the "gate" is the point
+    straight ahead on x = end_x."""
+    box = params.box_size
+    scale = lambda p: 2.0 * p / box - 1.0  # noqa: E731
+    target = _target(state, params, true=False)
+    done_all = state.gates_passed >= params.num_gates
+    pred3 = jnp.concatenate([target[:1], pred])
+    avg = state.path_length / jnp.maximum(state.steps, 1) / params.dt
+    gate_vel = jnp.where(done_all, 0.0, state.meas_vel)
+    parts = [
+        scale(state.pos), scale(target),
+        (jnp.linalg.norm(target - state.pos) / box[0])[None],
+        (avg / jnp.linalg.norm(params.v_max))[None],
+        gate_vel / jnp.maximum(params.gate_speed, 1e-3),
+        scale(pred3)[1:],
+        2.0 * (pred3 - state.pos) / box,
+        (k / params.max_horizon)[None],
+        (state.gates_passed / params.num_gates)[None],
+        (state.steps / params.max_steps)[None],
+    ]
+    return jnp.concatenate([jnp.asarray(p, jnp.float32).reshape(-1) for p in parts])
+
+
+def reset(key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
+    """A fresh episode: drone uniform in the spawn area, every gate re-drawn
+    (Algorithm 1), the filter initialised from a first measurement of gate 0."""
+    params = _as_jax(params)
+    k_pos, k_gates, k_meas = jax.random.split(key, 3)
+    pos = jax.random.uniform(k_pos, (3,), minval=params.spawn_low, maxval=params.spawn_high)
+    course = gates_lib.sample(k_gates, params)
+    z, _ = _measure(k_meas, course.pos[0], params)
+    cfg = filter_config(params)
+    false = jnp.zeros((), bool)
+    state = EnvState(
+        pos=pos, gates=course, gates_passed=jnp.zeros((), jnp.int32), steps=jnp.zeros((), jnp.int32),
+        path_length=jnp.zeros(()), filt=None if cfg is None else imm.init(z, cfg),
+        meas=z, meas_age=jnp.ones(()), meas_vel=jnp.zeros(2), path=trajectory.PathStats.zero(),
+        done=false, success=false, crashed=false, truncated=false, outcome=jnp.zeros((), jnp.int32))
+    pred, _, k = _crossing_prediction(state, params)
+    return observation(state, params, pred, k), state
+
+
+def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
+    """One step of dt seconds at velocity v = clip(action, -1, 1) * v_max * drone_speed_mult.
+
+    Returns (obs, state, reward, done, info). done = terminated (success or
+    failure) or truncated (max_steps). info holds success, crashed, truncated,
+    terminated, outcome (index into OUTCOMES), gates_passed, gate_passed (this
+    step), the reward terms of eq. 6 (r_gate, r_forward, r_complete,
+    r_collision, r_time, r_timeout), the prediction's error at the crossing
+    time (pred_error m, pred_error_rel as a fraction of the true centre's
+    distance from the box origin in (y, z)), horizon (steps), feasible,
+    peak_accel and rms_jerk."""
+    params = _as_jax(params)
+    G = params.num_gates
+    action = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+    vel = action * params.v_max * params.drone_speed_mult
+    p0, p1 = state.pos, state.pos + vel * params.dt
+    moved = state.gates
+    course = gates_lib.step(moved, params)
+
+    idx = jnp.minimum(state.gates_passed, G - 1)
+    all_before = state.gates_passed >= G
+    crossed, passed = gate_crossing(p0, p1, moved.pos[idx], course.pos[idx], params.gate_x[idx],
+                                    params.gate_radius)
+    crossed, passed = crossed & ~all_before, passed & ~all_before
+    hit = crossed & ~passed
+    out = ~is_inside_boundaries(p1, params.box_size)
+    gates_passed = state.gates_passed + passed.astype(jnp.int32)
+    path = trajectory.update(state.path, vel, params.dt)
+    feasible = trajectory.is_feasible(path, params.max_accel, params.max_jerk_rms)
+    reached = (gates_passed >= G) & (p1[0] >= params.end_x)
+    crashed = out | hit
+    infeasible = reached & ~crashed & (params.check_feasibility > 0.5) & ~feasible
+    success = reached & ~crashed & ~infeasible
+    terminated = crashed | success | infeasible
+    steps = state.steps + 1
+    truncated = (steps >= params.max_steps) & ~terminated
+    outcome = jnp.select([success, hit, out, infeasible, truncated],
+                         [SUCCESS, MISSED_GATE, BOUNDARY, INFEASIBLE, TIMEOUT], RUNNING)
+
+    # Sense the active gate; a new gate is always seen and restarts the filter.
+    new_idx = jnp.minimum(gates_passed, G - 1)
+    z, valid = _measure(key, course.pos[new_idx], params)
+    valid = valid | passed
+    age = jnp.where(passed, 1.0, state.meas_age)
+    meas_vel = jnp.where(passed, 0.0, jnp.where(valid, (z - state.meas) / (age * params.dt), state.meas_vel))
+    filt = state.filt
+    if filt is not None:
+        cfg = filter_config(params)
+        filt = jax.tree.map(lambda a, b: jnp.where(passed, a, b), imm.init(z, cfg),
+                            imm.step(filt, z, cfg, valid))
+
+    new = EnvState(
+        pos=p1, gates=course, gates_passed=gates_passed, steps=steps,
+        path_length=state.path_length + jnp.linalg.norm(p1 - p0), filt=filt,
+        meas=jnp.where(valid, z, state.meas), meas_age=jnp.where(valid, 1.0, state.meas_age + 1.0),
+        meas_vel=meas_vel, path=path, done=terminated | truncated, success=success, crashed=crashed,
+        truncated=truncated, outcome=outcome.astype(jnp.int32))
+
+    # Eq. 6. M: the move points at the target (cos > forward_cos_min) and
+    # brings the drone closer to it, or carries it across the target's plane
+    # (flying through a gate overshoots its centre, and still is progress).
+    target = _target(state, params, true=True)
+    move, to_target = p1 - p0, target - p0
+    aligned = jnp.sum(move * to_target) > params.forward_cos_min * jnp.linalg.norm(move) * jnp.linalg.norm(to_target)
+    closer = (jnp.linalg.norm(target - p1) < jnp.linalg.norm(to_target)) | ((p0[0] < target[0]) & (target[0] <= p1[0]))
+    terms = {
+        "r_gate": params.reward_gate * passed,
+        "r_forward": params.reward_forward * (aligned & closer),
+        "r_complete": params.reward_complete * success,
+        "r_collision": params.penalty_collision * crashed,
+        "r_time": params.penalty_time * (state.gates_passed + 1),
+        "r_timeout": params.penalty_timeout * truncated,
+    }
+    live = ~state.done
+    terms = {name: jnp.where(live, t, 0.0).astype(jnp.float32) for name, t in terms.items()}
+    reward = sum(terms.values())
+
+    # Past the end the episode stays where it ended.
+    new = jax.tree.map(lambda a, b: jnp.where(live, a, b), new, state)
+    pred, truth, k = _crossing_prediction(new, params)
+    obs = observation(new, params, pred, k)
+    err = jnp.linalg.norm(pred - truth)
+    info = {
+        "success": new.success, "crashed": new.crashed, "truncated": new.truncated,
+        "terminated": new.done & ~new.truncated, "outcome": new.outcome,
+        "gates_passed": new.gates_passed, "gate_passed": passed & live,
+        **terms,
+        "pred_error": err, "pred_error_rel": err / jnp.maximum(jnp.linalg.norm(truth), _TINY),
+        "horizon": k, "feasible": trajectory.is_feasible(new.path, params.max_accel, params.max_jerk_rms),
+        "peak_accel": new.path.peak_accel, "rms_jerk": trajectory.rms_jerk(new.path),
+    }
+    return obs, new, reward, new.done, info

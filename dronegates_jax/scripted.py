@@ -1,0 +1,27 @@
+"""A scripted controller, for tests, baselines and figures: it reads only the
+observation and steers at the predicted crossing point, slowing in x while the
+lateral gap is large. With the default course it succeeds in nearly every
+episode, so the course is solvable and a learned policy has a target to meet."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from dronegates_jax.params import EnvParams
+
+
+def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.25) -> jax.Array:
+    """Action (..., 3) in [-1, 1] for observation(s) (..., OBS_SIZE).
+
+    Lateral: close the gap to the predicted crossing point at full speed.
+    Forward: full speed when the gap is under ``gap_slow`` m, otherwise slower
+    (down to 20 %) in proportion to the gap, so the drone does not reach the
+    plane before it has lined up."""
+    box = jnp.asarray(params.box_size)
+    offset = obs[..., 12:15] * box / 2.0  # predicted crossing point - drone, m
+    vmax = jnp.asarray(params.v_max) * params.drone_speed_mult
+    lateral = jnp.clip(offset[..., 1:] / vmax[1:], -1.0, 1.0)
+    gap = jnp.linalg.norm(offset[..., 1:], axis=-1)
+    forward = jnp.where(gap > gap_slow, jnp.clip(1.0 - gap, 0.2, 1.0), 1.0)
+    return jnp.concatenate([forward[..., None], lateral], axis=-1)

@@ -1,0 +1,311 @@
+"""The functional environment: hand-computed rewards and outcomes, the done
+contract, vmap == loop, jit == eager, no retracing, vmapping over params."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dronegates_jax as dg
+from dronegates_jax import env as env_lib
+from dronegates_jax import gates as gates_lib
+from dronegates_jax.geometry import is_inside_boundaries
+
+from conftest import hand_state, jit_reset, jit_step, static_params, tree_allclose
+
+FWD = jnp.array([1.0, 0.0, 0.0])
+HOVER = jnp.zeros(3)
+
+
+def step_once(state, action, params, seed=0):
+    return jit_step(jax.random.PRNGKey(seed), state, jnp.asarray(action, jnp.float32), params)
+
+
+# --- eq. 6, by hand -------------------------------------------------------------
+
+
+def test_forward_step_reward():
+    p = static_params()
+    s = hand_state(p, (3.0, 2.5, 1.5))
+    _, s2, r, done, info = step_once(s, FWD, p)
+    np.testing.assert_allclose(s2.pos, [3.15, 2.5, 1.5], rtol=1e-6)
+    assert float(info["r_forward"]) == 0.5 and float(info["r_time"]) == pytest.approx(-0.65)
+    assert float(r) == pytest.approx(0.5 - 0.65)
+    assert not bool(done)
+
+
+def test_moving_away_or_sideways_earns_no_forward_term():
+    p = static_params()
+    s = hand_state(p, (3.0, 2.5, 1.5))
+    for a in ([-1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0]):
+        _, _, r, _, info = step_once(s, a, p)
+        assert float(info["r_forward"]) == 0.0
+        assert float(r) == pytest.approx(-0.65)
+    _, _, r, _, info = step_once(s, HOVER, p)
+    assert float(info["r_forward"]) == 0.0
+
+
+def test_passing_the_active_gate():
+    p = static_params()
+    s = hand_state(p, (3.45, 2.5, 1.5))
+    _, s2, r, done, info = step_once(s, FWD, p)
+    assert bool(info["gate_passed"]) and int(info["gates_passed"]) == 1
+    assert float(r) == pytest.approx(25.0 + 0.5 - 0.65)
+    assert not bool(done)
+    # The time penalty now counts the passed gate: -0.65 * 2.
+    _, _, r, _, info = step_once(s2, HOVER, p)
+    assert float(r) == pytest.approx(-1.3)
+
+
+def test_fast_segment_passes_without_tunnelling():
+    p = static_params(drone_speed_mult=5.0)  # 0.75 m per step in x
+    s = hand_state(p, (3.2, 2.5, 1.5))
+    _, s2, r, _, info = step_once(s, FWD, p)
+    assert bool(info["gate_passed"]) and float(s2.pos[0]) == pytest.approx(3.95)
+    # The same jump 0.8 m off the centre is a hit, not a tunnel.
+    s = hand_state(p, (3.2, 3.3, 1.5))
+    _, s2, r, done, info = step_once(s, FWD, p)
+    assert bool(done) and bool(info["crashed"]) and int(info["outcome"]) == env_lib.MISSED_GATE
+    assert float(r) == pytest.approx(-100.0 + 0.5 - 0.65)
+
+
+def test_leaving_the_box_is_a_collision():
+    p = static_params()
+    s = hand_state(p, (1.0, 2.5, 2.95))
+    _, s2, r, done, info = step_once(s, [0.0, 0.0, 1.0], p)
+    assert bool(done) and bool(info["crashed"]) and int(info["outcome"]) == env_lib.BOUNDARY
+    assert float(r) == pytest.approx(-100.0 - 0.65)
+    assert not bool(info["success"])
+
+
+def test_success_needs_every_gate_then_the_end_area():
+    p = static_params()
+    s = hand_state(p, (9.45, 2.5, 1.5), gates_passed=3)
+    _, s2, r, done, info = step_once(s, FWD, p)
+    assert bool(done) and bool(info["success"]) and int(info["outcome"]) == env_lib.SUCCESS
+    # complete + forward (straight ahead is the target after the last gate) + time * (3 + 1)
+    assert float(r) == pytest.approx(100.0 + 0.5 - 0.65 * 4)
+    # The same flight with a gate missing is no success.
+    s = hand_state(p, (9.45, 2.5, 1.5), gates_passed=2)
+    _, s2, r, done, info = step_once(s, FWD, p)
+    assert not bool(done) and not bool(info["success"])
+
+
+def test_gates_count_only_in_order():
+    p = static_params()
+    # Gate 0 (x = 3.5) is active; flying through gate 1's ring (x = 5.5) does not count.
+    s = hand_state(p, (5.45, 2.5, 1.5), gates_passed=0)
+    _, s2, r, done, info = step_once(s, FWD, p)
+    assert not bool(info["gate_passed"]) and int(info["gates_passed"]) == 0
+    # A whole course flown straight through three aligned rings, in order.
+    s = hand_state(p, (1.0, 2.5, 1.5))
+    passed_at = []
+    for t in range(80):
+        _, s, r, done, info = step_once(s, FWD, p, seed=t)
+        if bool(info["gate_passed"]):
+            passed_at.append((int(info["gates_passed"]), float(s.pos[0])))
+        if bool(done):
+            break
+    assert [n for n, _ in passed_at] == [1, 2, 3]
+    for (_, x), gx in zip(passed_at, [3.5, 5.5, 7.5]):  # counted on the step that crossed the plane
+        assert gx - 1e-5 <= x < gx + 0.15
+    assert bool(info["success"]) and float(s.pos[0]) >= 9.5
+
+
+def test_feasibility_check_turns_a_success_into_a_failure():
+    p = static_params(check_feasibility=1.0, max_accel=0.1)
+    s = hand_state(p, (9.45, 2.5, 1.5), gates_passed=3)  # from rest to 0.15 m/s: 0.15 m/s^2 > 0.1
+    _, _, r, done, info = step_once(s, FWD, p)
+    assert bool(done) and not bool(info["success"]) and int(info["outcome"]) == env_lib.INFEASIBLE
+    assert float(info["r_complete"]) == 0.0
+    p = p.replace(check_feasibility=0.0)
+    _, _, r, done, info = step_once(s, FWD, p)
+    assert bool(info["success"]) and not bool(info["feasible"])
+
+
+# --- done / truncation contract -------------------------------------------------
+
+
+def test_truncation_and_terminal_state_is_frozen():
+    p = static_params(max_steps=5.0, penalty_timeout=-7.0)
+    s = hand_state(p, (1.0, 2.5, 1.5))
+    for t in range(5):
+        obs, s, r, done, info = step_once(s, HOVER, p, seed=t)
+    assert bool(done) and bool(info["truncated"]) and not bool(info["terminated"])
+    assert int(info["outcome"]) == env_lib.TIMEOUT
+    assert float(r) == pytest.approx(-0.65 - 7.0)
+    # No auto-reset: stepping a done state returns it unchanged, with zero reward.
+    obs2, s2, r2, done2, info2 = step_once(s, FWD, p, seed=9)
+    tree_allclose(s2, s)
+    np.testing.assert_array_equal(obs2, obs)
+    assert float(r2) == 0.0 and bool(done2) and bool(info2["truncated"])
+    assert not bool(info2["gate_passed"])
+
+
+def test_crashed_state_stays_crashed():
+    p = static_params()
+    s = hand_state(p, (1.0, 2.5, 2.95))
+    _, s, _, _, _ = step_once(s, [0, 0, 1.0], p)
+    _, s2, r, done, info = step_once(s, [0, 0, -1.0], p)
+    assert bool(done) and bool(info["crashed"]) and float(r) == 0.0
+    tree_allclose(s2, s)
+
+
+# --- reset, observation ----------------------------------------------------------
+
+
+def test_reset_lands_in_spawn_area_and_observation_shape():
+    p = dg.EnvParams()
+    obs, s = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(1), 4096), p)
+    pos = np.asarray(s.pos)
+    assert np.all(pos >= np.asarray(p.spawn_low)) and np.all(pos <= np.asarray(p.spawn_high))
+    assert obs.shape == (4096, dg.OBS_SIZE) and obs.dtype == jnp.float32
+    assert np.all(np.abs(np.asarray(obs)) <= 2.0)  # scaled to O(1)
+    # The spawn area is used, not a point.
+    assert pos[:, 0].max() - pos[:, 0].min() > 1.9 and pos[:, 1].max() - pos[:, 1].min() > 4.9
+
+
+def test_observation_modes_differ_only_in_the_prediction():
+    key = jax.random.PRNGKey(5)
+    outs = {}
+    for mode in dg.OBS_MODES:
+        p = dg.EnvParams(obs_mode=mode)
+        obs, s = dg.reset(key, p)
+        for t in range(5):
+            obs, s, *_ = dg.step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
+        outs[mode] = np.asarray(obs)
+    pred_slots = np.r_[10:15]
+    others = np.setdiff1d(np.arange(dg.OBS_SIZE), pred_slots)
+    for mode in dg.OBS_MODES:
+        np.testing.assert_allclose(outs[mode][others], outs["imm"][others], atol=1e-6)
+    assert not np.allclose(outs["imm"][pred_slots], outs["none"][pred_slots])
+    assert not np.allclose(outs["oracle"][pred_slots], outs["none"][pred_slots])
+
+
+def test_oracle_prediction_is_exact():
+    p = dg.EnvParams(obs_mode="oracle", pattern_probs=(0.0, 0.25, 0.25, 0.25, 0.25))
+    obs, s = jit_reset(jax.random.PRNGKey(2), p)
+    _, s, r, d, info = step_once(s, [0.5, 0.0, 0.0], p)
+    assert float(info["pred_error"]) < 1e-5
+    # ...and the truth it is compared to really is k steps on: step the course k times.
+    k = int(info["horizon"])
+    g = s.gates
+    for _ in range(k):
+        g = gates_lib.step(g, p)
+    np.testing.assert_allclose(g.pos[0], env_lib._crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
+
+
+# --- transformations --------------------------------------------------------------
+
+
+def rollout_actions(n, T, seed=0):
+    rng = np.random.default_rng(seed)
+    return jnp.asarray(rng.uniform(-0.4, 1.0, (T, n, 3)), jnp.float32)
+
+
+def test_vmap_equals_python_loop():
+    p = dg.EnvParams()
+    n, T = 6, 25
+    keys = jax.random.split(jax.random.PRNGKey(7), n)
+    acts = rollout_actions(n, T)
+    obs_b, s_b = jax.vmap(dg.reset, in_axes=(0, None))(keys, p)
+    vstep = jax.jit(jax.vmap(dg.step, in_axes=(0, 0, 0, None)))
+    singles = [jit_reset(keys[i], p) for i in range(n)]
+    for t in range(T):
+        step_keys = jax.random.split(jax.random.PRNGKey(100 + t), n)
+        obs_b, s_b, r_b, d_b, info_b = vstep(step_keys, s_b, acts[t], p)
+        for i in range(n):
+            obs_i, s_i, r_i, d_i, info_i = jit_step(step_keys[i], singles[i][1], acts[t, i], p)
+            singles[i] = (obs_i, s_i)
+            # float32: the IMM's mode probabilities differ in the 5th digit
+            # between compilations; a wrong index or key would differ at O(1).
+            np.testing.assert_allclose(obs_b[i], obs_i, atol=1e-4)
+            np.testing.assert_allclose(r_b[i], r_i, atol=1e-4)
+            assert bool(d_b[i]) == bool(d_i)
+            tree_allclose(jax.tree.map(lambda a: a[i], s_b), s_i, atol=1e-4, rtol=1e-4)
+
+
+def test_jit_equals_eager():
+    p = dg.EnvParams()
+    obs_e, s_e = dg.reset(jax.random.PRNGKey(8), p)
+    obs_j, s_j = jit_reset(jax.random.PRNGKey(8), p)
+    np.testing.assert_allclose(obs_e, obs_j, atol=1e-6)
+    acts = rollout_actions(1, 15, seed=1)[:, 0]
+    with jax.disable_jit():
+        eager = []
+        s = s_e
+        for t in range(15):
+            out = dg.step(jax.random.PRNGKey(t), s, acts[t], p)
+            s = out[1]
+            eager.append(out)
+    s = s_j
+    for t in range(15):
+        out = jit_step(jax.random.PRNGKey(t), s, acts[t], p)
+        s = out[1]
+        tree_allclose(out[:4], eager[t][:4], atol=1e-4, rtol=1e-4)
+        tree_allclose(out[4], eager[t][4], atol=1e-4, rtol=1e-4)
+
+
+def test_changing_speed_multipliers_does_not_retrace():
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def run(key, params):
+        obs, s = dg.reset(key, params)
+        obs, s, r, d, info = dg.step(key, s, FWD, params)
+        return s.pos, s.gates.pos
+
+    chex.clear_trace_counter()
+    base = dg.EnvParams()
+    outs = []
+    for drone, gate in [(1.0, 1.0), (2.0, 3.0), (0.5, 10), (3, 0.25)]:  # ints and floats alike
+        outs.append(run(jax.random.PRNGKey(0), base.replace(drone_speed_mult=drone, gate_speed_mult=gate)))
+    # The values did reach the computation.
+    assert not np.allclose(outs[0][0], outs[1][0])
+    assert not np.allclose(outs[0][1], outs[1][1])
+
+
+def test_vmap_over_params():
+    base = dg.EnvParams()
+    mults = jnp.array([0.5, 1.0, 2.0, 4.0])
+    batched = jax.vmap(lambda m: base.replace(drone_speed_mult=m, gate_speed_mult=m))(mults)
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    obs, s = jax.vmap(dg.reset)(keys, batched)
+    obs, s2, r, d, info = jax.vmap(dg.step, in_axes=(0, 0, 0, 0))(keys, s, jnp.tile(FWD, (4, 1)), batched)
+    np.testing.assert_allclose(s2.pos[:, 0] - s.pos[:, 0], 0.15 * np.asarray(mults), rtol=1e-5)
+    for i, m in enumerate(mults):
+        _, si = dg.reset(keys[i], base.replace(drone_speed_mult=m, gate_speed_mult=m))
+        _, si2, ri, *_ = dg.step(keys[i], si, FWD, base.replace(drone_speed_mult=m, gate_speed_mult=m))
+        np.testing.assert_allclose(s2.pos[i], si2.pos, atol=1e-6)
+        np.testing.assert_allclose(s2.gates.pos[i], si2.gates.pos, atol=1e-6)
+        np.testing.assert_allclose(r[i], ri, atol=1e-6)
+
+
+def test_long_random_rollouts_stay_finite():
+    p = dg.EnvParams(meas_dropout=0.3, gate_speed_mult=3.0)
+    n, T = 2048, 300
+
+    @jax.jit
+    def run(key):
+        keys = jax.random.split(key, n)
+        obs, s = jax.vmap(dg.reset, in_axes=(0, None))(keys, p)
+
+        def body(s, k):
+            ka, ks = jax.random.split(k)
+            a = jax.random.uniform(ka, (n, 3), minval=-1.0, maxval=1.0) + jnp.array([0.6, 0.0, 0.0])
+            obs, s2, r, d, info = jax.vmap(dg.step, in_axes=(0, 0, 0, None))(jax.random.split(ks, n), s, a, p)
+            lo, hi = gates_lib.bounds(p)
+            gates_ok = jnp.all((s2.gates.pos >= lo - 1e-5) & (s2.gates.pos <= hi + 1e-5))
+            inside = is_inside_boundaries(s2.pos, p.box_size)
+            finite = (jnp.all(jnp.isfinite(obs)) & jnp.all(jnp.isfinite(r))
+                      & jnp.all(jnp.isfinite(s2.filt.covs)) & jnp.all(jnp.isfinite(s2.filt.mode_probs)))
+            return s2, (finite, gates_ok, jnp.all(inside | d), jnp.mean(d))
+
+        s, (finite, gates_ok, inside_or_done, frac_done) = jax.lax.scan(body, s, jax.random.split(key, T))
+        return finite, gates_ok, inside_or_done, frac_done, s.outcome
+
+    finite, gates_ok, inside_or_done, frac_done, outcome = run(jax.random.PRNGKey(0))
+    assert bool(jnp.all(finite)) and bool(jnp.all(gates_ok)) and bool(jnp.all(inside_or_done))
+    assert float(frac_done[-1]) == 1.0  # every episode ended within 300 steps (max_steps 200)
+    assert set(np.unique(np.asarray(outcome))) <= {env_lib.SUCCESS, env_lib.BOUNDARY, env_lib.MISSED_GATE,
+                                                   env_lib.TIMEOUT}

@@ -1,0 +1,160 @@
+"""The IMM filter against filterpy's IMMEstimator, step by step, in float64."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from filterpy.kalman import IMMEstimator, KalmanFilter
+
+from dronegates_jax import imm
+
+jax.config.update("jax_enable_x64", True)
+
+TOL = 1e-6
+
+
+def manoeuvring_track(seed: int, steps: int, meas_std: float):
+    """A target that alternates constant-velocity legs and random
+    constant-acceleration manoeuvres, and noisy position measurements of it."""
+    rng = np.random.default_rng(seed)
+    pos, vel, acc = np.array([2.0, 1.5]), np.array([0.03, -0.01]), np.zeros(2)
+    truth = np.zeros((steps, 2))
+    for t in range(steps):
+        if t % 20 == 0:
+            acc = rng.normal(0, 0.004, 2) if rng.random() < 0.6 else np.zeros(2)
+        vel = vel + acc
+        pos = pos + vel
+        truth[t] = pos
+    return truth, truth + rng.normal(0, meas_std, truth.shape)
+
+
+def config64(**kw):
+    base = dict(transition=np.array([[0.925, 0.075], [0.075, 0.925]]), init_mode_probs=np.array([0.5, 0.5]),
+                process_noise=np.array([1e-4, 1e-5]), meas_std=np.float64(0.05),
+                init_std=np.array([0.5, 0.05, 0.01]), dt=np.float64(1.0))
+    base.update(kw)
+    return imm.IMMConfig(**base)
+
+
+def filterpy_twin(state: imm.IMMState, cfg: imm.IMMConfig) -> IMMEstimator:
+    F, Q, H, R = (np.asarray(a) for a in imm.model_matrices(cfg))
+    filters = []
+    for i in range(len(cfg.models)):
+        kf = KalmanFilter(dim_x=6, dim_z=2)
+        kf.F, kf.Q, kf.H, kf.R = F[i], Q[i], H, R
+        kf.x, kf.P = np.array(state.means[i]), np.array(state.covs[i])
+        filters.append(kf)
+    return IMMEstimator(filters, np.array(state.mode_probs), np.array(cfg.transition))
+
+
+@pytest.fixture(scope="module")
+def jit_step():
+    return jax.jit(imm.step, static_argnums=())
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_filterpy_step_by_step(seed, jit_step):
+    cfg = config64()
+    _, zs = manoeuvring_track(seed, 250, 0.05)
+    state = imm.init(jnp.asarray(zs[0]), cfg)
+    ref = filterpy_twin(state, cfg)
+    worst = {"means": 0.0, "covs": 0.0, "mode_probs": 0.0, "estimate": 0.0}
+    probs_seen = []
+    for z in zs[1:]:
+        ref.predict()
+        ref.update(z)
+        state = jit_step(state, jnp.asarray(z), cfg)
+        for i, f in enumerate(ref.filters):
+            worst["means"] = max(worst["means"], np.abs(f.x - np.asarray(state.means[i])).max())
+            worst["covs"] = max(worst["covs"], np.abs(f.P - np.asarray(state.covs[i])).max())
+        worst["mode_probs"] = max(worst["mode_probs"], np.abs(ref.mu - np.asarray(state.mode_probs)).max())
+        x, P = imm.estimate(state)
+        worst["estimate"] = max(worst["estimate"], np.abs(ref.x - np.asarray(x)).max(), np.abs(ref.P - np.asarray(P)).max())
+        probs_seen.append(float(state.mode_probs[1]))
+    assert all(v < TOL for v in worst.values()), worst
+    # The track must actually exercise the mode switching, or the test proves little.
+    assert max(probs_seen) - min(probs_seen) > 0.2
+
+
+def test_missing_measurement_is_prediction_only(jit_step):
+    cfg = config64()
+    _, zs = manoeuvring_track(3, 60, 0.05)
+    state = imm.init(jnp.asarray(zs[0]), cfg)
+    ref = filterpy_twin(state, cfg)
+    for t, z in enumerate(zs[1:]):
+        ref.predict()
+        present = t % 3 != 2
+        if present:
+            ref.update(z)
+        else:  # filterpy leaves mu at its prior (before update it equals mu); cbar is the predicted one
+            ref.mu = ref.cbar.copy()
+            ref._compute_mixing_probabilities()
+        state = jit_step(state, jnp.asarray(z), cfg, present)
+        for i, f in enumerate(ref.filters):
+            np.testing.assert_allclose(np.asarray(state.means[i]), f.x, atol=TOL)
+            np.testing.assert_allclose(np.asarray(state.covs[i]), f.P, atol=TOL)
+        np.testing.assert_allclose(np.asarray(state.mode_probs), ref.mu, atol=TOL)
+
+
+def test_identical_models_equal_single_kalman_filter(jit_step):
+    cfg = config64(process_noise=np.array([1e-4, 1e-4]), models=("cv", "cv"))
+    single = imm.IMMConfig.cv_only(q=1e-4, meas_std=np.float64(0.05), init_std=np.array([0.5, 0.05, 0.01]),
+                                   dt=np.float64(1.0))
+    _, zs = manoeuvring_track(4, 200, 0.05)
+    s2, s1 = imm.init(jnp.asarray(zs[0]), cfg), imm.init(jnp.asarray(zs[0]), single)
+    F, Q, H, R = (np.asarray(a)[0] if a.ndim == 3 else np.asarray(a) for a in imm.model_matrices(single))
+    kf = KalmanFilter(dim_x=6, dim_z=2)
+    kf.F, kf.Q, kf.H, kf.R = F, Q, H, R
+    kf.x, kf.P = np.array(s1.means[0]), np.array(s1.covs[0])
+    for z in zs[1:]:
+        s2, s1 = jit_step(s2, jnp.asarray(z), cfg), jit_step(s1, jnp.asarray(z), single)
+        kf.predict()
+        kf.update(z)
+        x2, P2 = imm.estimate(s2)
+        np.testing.assert_allclose(np.asarray(x2), kf.x, atol=TOL)
+        np.testing.assert_allclose(np.asarray(P2), kf.P, atol=TOL)
+        np.testing.assert_allclose(np.asarray(s1.means[0]), kf.x, atol=TOL)
+        np.testing.assert_allclose(np.asarray(s2.mode_probs), [0.5, 0.5], atol=TOL)
+
+
+def test_transition_convention_row_is_from():
+    # An asymmetric chain: from CV one always jumps to CA; from CA one stays.
+    # With no measurement, the predicted probabilities are mu @ T (rows = from).
+    cfg = config64(transition=np.array([[0.0, 1.0], [0.0, 1.0]]), init_mode_probs=np.array([0.9, 0.1]))
+    state = imm.init(jnp.zeros(2), cfg)
+    state = imm.step(state, jnp.zeros(2), cfg, False)
+    np.testing.assert_allclose(np.asarray(state.mode_probs), [0.0, 1.0], atol=1e-12)
+    cfg = config64(transition=np.array([[0.8, 0.2], [0.4, 0.6]]), init_mode_probs=np.array([0.25, 0.75]))
+    state = imm.step(imm.init(jnp.zeros(2), cfg), jnp.zeros(2), cfg, False)
+    np.testing.assert_allclose(np.asarray(state.mode_probs), np.array([0.25, 0.75]) @ cfg.transition, atol=1e-12)
+
+
+def test_predict_k_steps_equals_repeated_transition():
+    cfg = config64()
+    _, zs = manoeuvring_track(5, 40, 0.05)
+    state = imm.init(jnp.asarray(zs[0]), cfg)
+    for z in zs[1:]:
+        state = imm.step(state, jnp.asarray(z), cfg)
+    F = np.asarray(imm.model_matrices(cfg)[0])
+    predict = jax.jit(imm.predict)  # k is traced: one compile for every k
+    for k in [0, 1, 7, 30]:
+        expect = sum(float(state.mode_probs[i]) * (np.linalg.matrix_power(F[i], k) @ np.asarray(state.means[i]))[:2]
+                     for i in range(2))
+        np.testing.assert_allclose(np.asarray(predict(state, k, cfg)), expect, atol=1e-9)
+    assert predict._cache_size() == 1
+
+
+def test_covariances_stay_symmetric_positive_definite_in_float32():
+    cfg = imm.IMMConfig()  # float32 defaults
+    _, zs = manoeuvring_track(6, 400, 0.02)
+    zs = zs.astype(np.float32)
+    state = imm.init(jnp.asarray(zs[0]), cfg)
+    step = jax.jit(imm.step)
+    for z in zs[1:]:
+        state = step(state, jnp.asarray(z), cfg)
+        covs = np.asarray(state.covs, np.float64)
+        np.testing.assert_array_equal(covs, np.swapaxes(covs, -1, -2))
+        # CV's acceleration block is exactly zero; the rest must be positive definite.
+        assert np.all(np.linalg.eigvalsh(covs[1]) > 0)
+        assert np.all(np.linalg.eigvalsh(covs[0][:4, :4]) > 0)
+    assert np.all(np.isfinite(np.asarray(state.means)))
