@@ -68,7 +68,7 @@ def filter_config(params: EnvParams) -> imm.IMMConfig | None:
     common = dict(meas_std=jnp.maximum(params.meas_noise_std, 1e-3),
                   init_std=params.imm_init_std, dt=params.dt)
     if params.obs_mode == "imm":
-        return imm.IMMConfig(transition=params.imm_transition, init_mode_probs=jnp.full(2, 0.5),
+        return imm.IMMConfig(transition=params.imm_transition, init_mode_probs=jnp.full(2, 0.5, jnp.float32),
                              process_noise=jnp.stack([params.imm_q_cv, params.imm_q_ca]), **common)
     if params.obs_mode == "cv":
         return imm.IMMConfig.cv_only(q=params.imm_q_cv, **common)
@@ -93,6 +93,12 @@ def _target(state: EnvState, params: EnvParams, true: bool) -> jax.Array:
     gate = jnp.concatenate([params.gate_x[idx][None], yz])
     end = jnp.concatenate([params.end_x[None], state.pos[1:]])
     return jnp.where(state.gates_passed >= params.num_gates, end, gate)
+
+
+def _lateral_potential(state: EnvState, params: EnvParams) -> jax.Array:
+    """-shaping_lateral * distance (m) from the drone to the active gate's axis."""
+    gap = jnp.linalg.norm(_target(state, params, true=True)[1:] - state.pos[1:])
+    return -params.shaping_lateral * gap
 
 
 def horizon(state: EnvState, params: EnvParams) -> jax.Array:
@@ -164,15 +170,15 @@ def reset(key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
     (Algorithm 1), the filter initialised from a first measurement of gate 0."""
     params = _as_jax(params)
     k_pos, k_gates, k_meas = jax.random.split(key, 3)
-    pos = jax.random.uniform(k_pos, (3,), minval=params.spawn_low, maxval=params.spawn_high)
+    pos = jax.random.uniform(k_pos, (3,), jnp.float32, minval=params.spawn_low, maxval=params.spawn_high)
     course = gates_lib.sample(k_gates, params)
     z, _ = _measure(k_meas, course.pos[0], params)
     cfg = filter_config(params)
     false = jnp.zeros((), bool)
     state = EnvState(
         pos=pos, gates=course, gates_passed=jnp.zeros((), jnp.int32), steps=jnp.zeros((), jnp.int32),
-        path_length=jnp.zeros(()), filt=None if cfg is None else imm.init(z, cfg),
-        meas=z, meas_age=jnp.ones(()), meas_vel=jnp.zeros(2), path=trajectory.PathStats.zero(),
+        path_length=jnp.zeros((), jnp.float32), filt=None if cfg is None else imm.init(z, cfg),
+        meas=z, meas_age=jnp.ones((), jnp.float32), meas_vel=jnp.zeros(2, jnp.float32), path=trajectory.PathStats.zero(),
         done=false, success=false, crashed=false, truncated=false, outcome=jnp.zeros((), jnp.int32))
     pred, _, k = _crossing_prediction(state, params)
     return observation(state, params, pred, k), state
@@ -185,7 +191,8 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
     failure) or truncated (max_steps). info holds success, crashed, truncated,
     terminated, outcome (index into OUTCOMES), gates_passed, gate_passed (this
     step), the reward terms of eq. 6 (r_gate, r_forward, r_complete,
-    r_collision, r_time, r_timeout), the prediction's error at the crossing
+    r_collision, r_time) and those added to it (r_timeout, r_shaping; both
+    zero with the paper's defaults), the prediction's error at the crossing
     time (pred_error m, pred_error_rel as a fraction of the true centre's
     distance from the box origin in (y, z)), horizon (steps), feasible,
     peak_accel and rms_jerk."""
@@ -253,6 +260,12 @@ def step(key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams):
     }
     live = ~state.done
     terms = {name: jnp.where(live, t, 0.0).astype(jnp.float32) for name, t in terms.items()}
+    # Optional potential-based shaping (Ng et al. 1999; off by default), kept
+    # out of the eq. 6 terms: F = gamma * phi(s') - phi(s), phi = -c * lateral
+    # gap to the active gate, phi = 0 after the last gate and at the end.
+    phi0 = _lateral_potential(state, params)
+    phi1 = jnp.where(new.done, 0.0, _lateral_potential(new, params))
+    terms["r_shaping"] = jnp.where(live, params.shaping_gamma * phi1 - phi0, 0.0).astype(jnp.float32)
     reward = sum(terms.values())
 
     # Past the end the episode stays where it ended.

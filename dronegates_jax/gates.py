@@ -75,10 +75,6 @@ def _angle_vector(angle: jax.Array) -> jax.Array:
     return jnp.stack([jnp.cos(angle), jnp.sin(angle)])
 
 
-def _unit_vector(key: jax.Array) -> jax.Array:
-    return _angle_vector(jax.random.uniform(key, (), minval=0.0, maxval=2 * jnp.pi))
-
-
 def _in_disc(u_radius: jax.Array, u_angle: jax.Array) -> jax.Array:
     """Uniform point in the unit disc from two uniforms in [0, 1)."""
     return jnp.sqrt(u_radius) * _angle_vector(2 * jnp.pi * u_angle)
@@ -101,38 +97,39 @@ def _hash_uniforms(seed: jax.Array, count: jax.Array, n: int) -> jax.Array:
 
 
 def _sample_one(key: jax.Array, params: EnvParams) -> GateState:
+    # One threefry draw per gate: every random call is a full threefry in the
+    # compiled program, and reset runs inside every auto-reset step.
+    bits = jax.random.bits(key, (11,), jnp.uint32)
+    u = (bits[:10] >> 8).astype(jnp.float32) * (1.0 / (1 << 24))  # uniforms in [0, 1)
+    seed = bits[10]
     lo, hi = bounds(params)
-    ks = jax.random.split(key, 9)
-    u_disc = jax.random.uniform(ks[7], (2,))
-    pattern = jax.random.choice(ks[0], len(PATTERNS), p=jnp.asarray(params.pattern_probs))
-    pos = jax.random.uniform(ks[1], (2,), minval=lo, maxval=hi)
-    unit = _unit_vector(ks[2])
     half = 0.5 * (hi - lo)
-    phase = jax.random.uniform(ks[3], (), minval=0.0, maxval=2 * jnp.pi)
-    u01 = jax.random.uniform(ks[4], ())
+    cdf = jnp.cumsum(jnp.asarray(params.pattern_probs))
+    pattern = jnp.minimum(jnp.sum(u[0] >= cdf[:-1]), len(PATTERNS) - 1).astype(jnp.int32)
+    pos = lo + u[1:3] * (hi - lo)
+    unit = _angle_vector(2 * jnp.pi * u[3])
+    phase = 2 * jnp.pi * u[4]
     # Sinusoid: amplitude drawn in its range, shrunk so anchor +- amp*unit fits.
     amp_lo, amp_hi = params.sinusoid_amp[0], params.sinusoid_amp[1]
     amp_fit = jnp.min(half / jnp.maximum(jnp.abs(unit), 1e-6))
-    amp = jnp.minimum(amp_lo + u01 * (amp_hi - amp_lo), amp_fit)
+    amp = jnp.minimum(amp_lo + u[5] * (amp_hi - amp_lo), amp_fit)
     # Circle: radius drawn in its range, shrunk to fit the narrower axis.
     rad_lo, rad_hi = params.circle_radius[0], params.circle_radius[1]
-    rad = jnp.minimum(rad_lo + u01 * (rad_hi - rad_lo), jnp.min(half))
+    rad = jnp.minimum(rad_lo + u[5] * (rad_hi - rad_lo), jnp.min(half))
     size = jnp.where(pattern == SINUSOID, amp, jnp.where(pattern == CIRCLE, rad, 0.0))
     reach = jnp.where(pattern == SINUSOID, amp * jnp.abs(unit), size)  # (2,)
-    anchor = jax.random.uniform(ks[5], (2,), minval=lo + reach, maxval=hi - reach)
-    spin = jnp.where(jax.random.bernoulli(ks[6]), 1.0, -1.0)
-    orbit = jnp.where(
-        pattern == SINUSOID, anchor + amp * jnp.sin(phase) * unit,
-        anchor + rad * jnp.stack([jnp.cos(phase), jnp.sin(phase)]))
+    anchor = lo + reach + u[6:8] * (hi - lo - 2 * reach)
+    spin = jnp.where(u[8] < 0.5, 1.0, -1.0)
+    orbit = jnp.where(pattern == SINUSOID, anchor + amp * jnp.sin(phase) * unit,
+                      anchor + rad * _angle_vector(phase))
     pos = jnp.where((pattern == SINUSOID) | (pattern == CIRCLE), orbit, pos)
     gate = GateState(
-        pattern=pattern.astype(jnp.int32), pos=pos, vel=jnp.zeros(2), anchor=anchor,
-        unit=jnp.where(pattern == MANOEUVRE, _in_disc(u_disc[0], u_disc[1]), unit),
-        accel=jnp.zeros(2), size=size, phase=phase, spin=spin, timer=jnp.zeros((), jnp.int32),
-        seed=jax.random.bits(ks[8], (), jnp.uint32), count=jnp.zeros((), jnp.uint32))
+        pattern=pattern, pos=pos, vel=jnp.zeros(2, jnp.float32), anchor=anchor,
+        unit=jnp.where(pattern == MANOEUVRE, _in_disc(u[9], u[3]), unit),
+        accel=jnp.zeros(2, jnp.float32), size=size, phase=phase, spin=spin, timer=jnp.zeros((), jnp.int32),
+        seed=seed, count=jnp.zeros((), jnp.uint32))
     # The first manoeuvre segment is drawn now, so step() only ever continues.
-    gate = _switch(gate, params)
-    return gate
+    return _switch(gate, params)
 
 
 def sample(key: jax.Array, params: EnvParams) -> GateState:
@@ -178,7 +175,7 @@ def _step_one(gate: GateState, params: EnvParams) -> GateState:
     size = jnp.maximum(gate.size, 1e-6)
     phase = gate.phase + jnp.where(gate.pattern == CIRCLE, gate.spin, 1.0) * s * dt / size
     sin_pos = gate.anchor + gate.size * jnp.sin(phase) * gate.unit
-    circ_pos = gate.anchor + gate.size * jnp.stack([jnp.cos(phase), jnp.sin(phase)])
+    circ_pos = gate.anchor + gate.size * _angle_vector(phase)
     p = gate.pattern
     pos = jnp.select([p == STATIC, (p == BOUNCE) | (p == MANOEUVRE), p == SINUSOID],
                      [gate.pos, lin_pos, sin_pos], circ_pos)

@@ -90,6 +90,8 @@ class EnvParams:
     penalty_time: jax.Array = _f32(-0.65)  # P_t, times (gates passed + 1)
     penalty_timeout: jax.Array = _f32(0.0)  # choice beyond eq. 6 (0 = paper)
     forward_cos_min: jax.Array = _f32(0.0)  # M = 1 needs cos(move, to-gate) > this
+    shaping_lateral: jax.Array = _f32(0.0)  # c of the potential -c * lateral gap (per m); 0 = off (paper)
+    shaping_gamma: jax.Array = _f32(0.99)  # gamma of the shaping term (match the learner's)
     # --- trajectory feasibility (section 2.1) ----------------------------------
     max_accel: jax.Array = _f32(0.25)  # m/s^2, peak |dv/dt| allowed
     max_jerk_rms: jax.Array = _f32(0.2)  # m/s^3, RMS |da/dt| allowed
@@ -158,6 +160,9 @@ class EnvParams:
             _bad(f"imm_transition={t.tolist()} must be >= 0 with each row (from-model) summing to 1")
         if not 0 <= v["meas_dropout"] < 1:
             _bad(f"meas_dropout={float(v['meas_dropout'])} must be in [0, 1)")
+        if v["shaping_lateral"] < 0 or not 0 < v["shaping_gamma"] <= 1:
+            _bad(f"shaping_lateral={float(v['shaping_lateral'])} must be >= 0 and shaping_gamma="
+                 f"{float(v['shaping_gamma'])} in (0, 1]")
         if not -1 <= v["forward_cos_min"] < 1:
             _bad(f"forward_cos_min={float(v['forward_cos_min'])} must be in [-1, 1)")
         for name in ["sinusoid_amp", "circle_radius", "manoeuvre_interval"]:

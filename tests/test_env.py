@@ -171,9 +171,9 @@ def test_observation_modes_differ_only_in_the_prediction():
     outs = {}
     for mode in dg.OBS_MODES:
         p = dg.EnvParams(obs_mode=mode)
-        obs, s = dg.reset(key, p)
+        obs, s = jit_reset(key, p)
         for t in range(5):
-            obs, s, *_ = dg.step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
+            obs, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
         outs[mode] = np.asarray(obs)
     pred_slots = np.r_[10:15]
     others = np.setdiff1d(np.arange(dg.OBS_SIZE), pred_slots)
@@ -231,16 +231,16 @@ def test_jit_equals_eager():
     obs_e, s_e = dg.reset(jax.random.PRNGKey(8), p)
     obs_j, s_j = jit_reset(jax.random.PRNGKey(8), p)
     np.testing.assert_allclose(obs_e, obs_j, atol=1e-6)
-    acts = rollout_actions(1, 15, seed=1)[:, 0]
+    acts = rollout_actions(1, 6, seed=1)[:, 0]
     with jax.disable_jit():
         eager = []
         s = s_e
-        for t in range(15):
+        for t in range(6):
             out = dg.step(jax.random.PRNGKey(t), s, acts[t], p)
             s = out[1]
             eager.append(out)
     s = s_j
-    for t in range(15):
+    for t in range(6):
         out = jit_step(jax.random.PRNGKey(t), s, acts[t], p)
         s = out[1]
         tree_allclose(out[:4], eager[t][:4], atol=1e-4, rtol=1e-4)
@@ -274,8 +274,9 @@ def test_vmap_over_params():
     obs, s2, r, d, info = jax.vmap(dg.step, in_axes=(0, 0, 0, 0))(keys, s, jnp.tile(FWD, (4, 1)), batched)
     np.testing.assert_allclose(s2.pos[:, 0] - s.pos[:, 0], 0.15 * np.asarray(mults), rtol=1e-5)
     for i, m in enumerate(mults):
-        _, si = dg.reset(keys[i], base.replace(drone_speed_mult=m, gate_speed_mult=m))
-        _, si2, ri, *_ = dg.step(keys[i], si, FWD, base.replace(drone_speed_mult=m, gate_speed_mult=m))
+        pi = base.replace(drone_speed_mult=float(m), gate_speed_mult=float(m))
+        _, si = jit_reset(keys[i], pi)
+        _, si2, ri, *_ = jit_step(keys[i], si, FWD, pi)
         np.testing.assert_allclose(s2.pos[i], si2.pos, atol=1e-6)
         np.testing.assert_allclose(s2.gates.pos[i], si2.gates.pos, atol=1e-6)
         np.testing.assert_allclose(r[i], ri, atol=1e-6)

@@ -90,6 +90,8 @@ def test_reset_redraws_every_gate():
 def test_gate_speed_multiplier_applies_without_resampling():
     p1 = only("bounce")
     g = gl.sample(jax.random.PRNGKey(2), p1)
+    lo, hi = gl.bounds(p1)
+    g = g.replace(pos=jnp.broadcast_to(0.5 * (lo + hi), g.pos.shape))  # away from the walls: no bounce
     a = gl.step(g, p1).pos - g.pos
     b = gl.step(g, p1.replace(gate_speed_mult=2.0)).pos - g.pos
     np.testing.assert_allclose(b, 2 * a, rtol=1e-4, atol=1e-7)

@@ -8,7 +8,14 @@ from filterpy.kalman import IMMEstimator, KalmanFilter
 
 from dronegates_jax import imm
 
-jax.config.update("jax_enable_x64", True)
+
+@pytest.fixture(autouse=True, scope="module")
+def float64():
+    # filterpy works in float64; the comparison at 1e-6 needs JAX there too,
+    # but only for this module (the env is float32 everywhere else).
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", False)
 
 TOL = 1e-6
 

@@ -1,0 +1,72 @@
+"""Shared pieces of the command lines: one-line errors (exit 2), the JAX
+environment set before JAX is imported, and a progress bar with ETA."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import sys
+import time
+import warnings
+
+
+def fail(message: str, code: int = 2):
+    """Prints ``error: message`` (one line) to stderr and exits with ``code``."""
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(code)
+
+
+def prepare_jax_env(devices: int = 1) -> None:
+    """Before JAX is imported: quiet XLA's C++ logging (cache loads warn about
+    CPU feature flags on every hit), and on a CPU-only host expose ``devices``
+    host devices so multi-device training can run there too."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    if devices > 1 and "jax" not in sys.modules:
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_force_host_platform_device_count" not in flags and not _has_accelerator():
+            os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+
+def _has_accelerator() -> bool:
+    platforms = os.environ.get("JAX_PLATFORMS", "")
+    return any(p in platforms for p in ("cuda", "gpu", "tpu", "rocm"))
+
+
+@contextlib.contextmanager
+def quiet_stdout():
+    """Brax prints 'Failed to import warp' on stdout at import; keep it out."""
+    with contextlib.redirect_stdout(io.StringIO()):
+        yield
+
+
+class progress_printer:
+    """A one-line progress bar with rate and ETA on stderr (a plain line per
+    update when stderr is not a terminal)."""
+
+    def __init__(self, label: str, width: int = 28):
+        self.label, self.width, self.t0 = label, width, time.perf_counter()
+        self.tty = sys.stderr.isatty()
+        self._open = False
+
+    def __call__(self, p) -> None:
+        frac = min(p.env_steps / max(p.total_steps, 1), 1.0)
+        elapsed = time.perf_counter() - self.t0
+        eta = elapsed * (1 - frac) / frac if frac > 0 else float("nan")
+        filled = int(round(self.width * frac))
+        bar = "#" * filled + "-" * (self.width - filled)
+        m = p.metrics
+        line = (f"{self.label} [{bar}] {100 * frac:5.1f}% {p.env_steps:>9,} steps | "
+                f"success {100 * m.get('success_rate', 0):5.1f}% reward {m.get('episode_reward', 0):7.1f} | "
+                f"{elapsed:5.1f}s elapsed, ETA {eta:5.1f}s")
+        if self.tty:
+            print("\r" + line, end="", file=sys.stderr, flush=True)
+            self._open = True
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self._open:
+            print(file=sys.stderr, flush=True)
+            self._open = False

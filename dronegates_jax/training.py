@@ -1,0 +1,553 @@
+"""Brax PPO driver: presets, the network, a run folder, checkpoints and ``load_run``.
+
+A run folder (what ``train`` writes) holds:
+  config.json        everything needed to rebuild the env and the network
+  policy.msgpack     (normaliser, policy, value) parameters, flax msgpack; rewritten
+                     atomically after every epoch, so an interrupted run is loadable
+  snapshots/         policy.msgpack at a few intermediate steps (Figure 7)
+  metrics.csv        env steps, wall time, episode reward / length / success, steps/s
+  summary.json       final evaluation on fresh episodes at nominal speeds, timings
+  training_curve.png Figure 5's style: reward and length, rolling mean +- std
+Nothing is pickled: loading reads JSON and msgpack only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from dronegates_jax import env as core
+from dronegates_jax.io import atomic_write_bytes, read_json, write_json
+from dronegates_jax.params import OBS_MODES, EnvParams
+
+CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
+SNAPSHOT_DIR = "snapshots"
+PROBE_EPISODES = 64  # fresh evaluation episodes at every epoch boundary
+
+# --- presets -------------------------------------------------------------------
+
+# Table 2 (Stable-Baselines3's PPO defaults) mapped onto Brax. SB3 collects
+# n_steps = 2048 transitions per update from its one env and cuts them into
+# minibatches of 64: here num_envs * unroll_length = 2048 (unroll 2 at 1024
+# envs; 1 beyond 2048 envs) and each minibatch is 64 transitions. SB3's
+# MlpPolicy: separate 64x64 tanh networks, orthogonal init (sqrt 2 hidden, 0.01
+# policy head), an unsquashed Gaussian with state-independent log std (init
+# std 1) whose samples are clipped to the action box, no observation
+# normalisation. The environment is the paper's as written: eq. 6 only, the
+# time limit a truncation.
+PAPER = dict(
+    learning_rate=3e-4, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
+    normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=10,
+    rollout_transitions=2048, minibatch_transitions=64, reward_scaling=1.0, normalize_observations=False,
+    hidden=(64, 64), activation="tanh", distribution="normal", init="sb3", forward_bias=0.0,
+    env={},
+)
+# The default: what reached >= 95 % success fastest in 300k steps on this
+# machine (benchmarks/bench_train.py). Beyond the paper: a timeout is a
+# failure (-100, terminal, the elapsed-time fraction is in the observation),
+# potential-based lateral shaping (c = 2 per m, policy-invariant), the policy
+# starts with a forward-biased mean action (the course lies along +x), Brax's
+# running observation normalisation, and 8 minibatches of num_envs/8 envs x 5
+# steps, 5 passes at learning rate 6e-4. See README, "Making the course learnable".
+FAST = dict(
+    learning_rate=6e-4, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
+    normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
+    unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
+    hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.55,
+    env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.99),
+)
+PRESETS = {"paper": PAPER, "fast": FAST}
+ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
+
+
+class ConfigError(ValueError):
+    """A training setting that cannot work, with a one-line message saying what to change."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    num_envs: int = 1024
+    timesteps: int = 300_000
+    seed: int = 0
+    obs_mode: str = "imm"
+    preset: str = "fast"
+    devices: int = 1
+    num_epochs: int = 10  # about this many checkpoints / progress updates (see plan_epochs)
+    eval_episodes: int = 1024
+    snapshots: int = 4
+    overrides: dict = dataclasses.field(default_factory=dict)  # preset fields to replace (env: merged)
+
+    def resolved(self) -> dict[str, Any]:
+        """The preset's settings with the batch geometry worked out for num_envs,
+        checked against what Brax can split."""
+        if self.preset not in PRESETS:
+            raise ConfigError(f"--preset {self.preset!r} is unknown; use one of {', '.join(PRESETS)}")
+        if self.obs_mode not in OBS_MODES:
+            raise ConfigError(f"--obs-mode {self.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
+        if self.num_envs < 1:
+            raise ConfigError(f"--num-envs must be a positive integer, got {self.num_envs}")
+        if self.timesteps < 1:
+            raise ConfigError(f"--timesteps must be a positive integer, got {self.timesteps}")
+        if self.devices < 1:
+            raise ConfigError(f"--devices must be a positive integer, got {self.devices}")
+        if self.num_envs % self.devices:
+            raise ConfigError(f"--num-envs {self.num_envs} must be a multiple of --devices {self.devices}")
+        if self.num_epochs < 1 or self.eval_episodes < 1 or self.snapshots < 0:
+            raise ConfigError("num_epochs and eval_episodes must be >= 1 and snapshots >= 0")
+        p = {k: v for k, v in PRESETS[self.preset].items()}
+        unknown = set(self.overrides) - set(p) - {"unroll_length", "num_minibatches", "batch_size"}
+        if unknown:
+            raise ConfigError(f"unknown preset settings {sorted(unknown)}; known: {sorted(p)}")
+        for k, v in self.overrides.items():
+            p[k] = {**p.get("env", {}), **v} if k == "env" else v
+        n = self.num_envs
+        if "rollout_transitions" in p:  # paper: n_steps-based geometry
+            unroll = max(1, p.pop("rollout_transitions") // n)
+            per_mb = p.pop("minibatch_transitions")
+            if per_mb % unroll:
+                raise ConfigError(f"--num-envs {n} gives {unroll}-step rollouts, which do not divide the paper "
+                                  f"preset's {per_mb}-transition minibatches; use a power of two")
+            batch = per_mb // unroll
+            if n % batch:
+                raise ConfigError(f"--num-envs {n} cannot be split into minibatches of {batch} envs; "
+                                  "use a power of two")
+            p.update(unroll_length=unroll, batch_size=batch, num_minibatches=n // batch)
+        else:
+            mb = p["num_minibatches"]
+            if n % mb:
+                raise ConfigError(f"--num-envs {n} cannot be split into the {self.preset} preset's {mb} "
+                                  f"minibatches; use a multiple of {mb}")
+            p["batch_size"] = n // mb
+        if (p["batch_size"] * p["num_minibatches"]) % n or (n // self.devices) % 1:
+            raise ConfigError(f"--num-envs {n} does not split into Brax's batches")
+        return p
+
+
+# --- the network -----------------------------------------------------------------
+
+
+def network_factory(spec: dict[str, Any]) -> Callable:
+    """Brax ``network_factory`` for a resolved preset: hidden sizes, activation,
+    action distribution, initialisation and the initial forward bias."""
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    kw = dict(policy_hidden_layer_sizes=tuple(spec["hidden"]), value_hidden_layer_sizes=tuple(spec["hidden"]),
+              activation=ACTIVATIONS[spec["activation"]], distribution_type=spec["distribution"])
+    if spec["distribution"] == "normal":
+        kw.update(noise_std_type="log", init_noise_std=1.0)
+    if spec["init"] == "sb3":
+        ortho = jax.nn.initializers.orthogonal
+        kw.update(policy_network_kernel_init_fn=ortho, policy_network_kernel_init_kwargs={"scale": math.sqrt(2)},
+                  value_network_kernel_init_fn=ortho, value_network_kernel_init_kwargs={"scale": math.sqrt(2)},
+                  mean_kernel_init_fn=ortho, mean_kernel_init_kwargs={"scale": 0.01})
+    bias = float(spec.get("forward_bias", 0.0))
+
+    def make(observation_size, action_size, preprocess_observations_fn=None, **extra):
+        if preprocess_observations_fn is not None:
+            extra["preprocess_observations_fn"] = preprocess_observations_fn
+        nets = ppo_networks.make_ppo_networks(observation_size, action_size, **kw, **extra)
+        if not bias:
+            return nets
+        policy = nets.policy_network
+        base_init = policy.init
+
+        def init(key):
+            # The mean of the x action starts at `bias` (pre-squash) instead of
+            # ~0: a zero-mean start drifts into walls before it ever meets a
+            # gate (0.3 % of random episodes pass one; 5 % with this bias).
+            params = base_init(key)
+            head = sorted(params["params"])[-1]
+            params["params"][head]["bias"] = params["params"][head]["bias"].at[0].add(bias)
+            return params
+
+        return dataclasses.replace(nets, policy_network=dataclasses.replace(policy, init=init))
+
+    return make
+
+
+def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
+    """Deterministic, jittable apply(params, obs (..., OBS_SIZE)) -> action in [-1, 1].
+    Parameters are an argument, so one compile serves every checkpoint."""
+    from brax.training.acme import running_statistics
+    from brax.training.agents.ppo import networks as ppo_networks
+
+    preprocess = running_statistics.normalize if spec["normalize_observations"] else None
+    nets = network_factory(spec)(core.OBS_SIZE, 3, preprocess_observations_fn=preprocess)
+    make_inference = ppo_networks.make_inference_fn(nets)
+    key = jax.random.PRNGKey(0)  # unused by a deterministic policy
+
+    def apply(params, obs: jax.Array) -> jax.Array:
+        action, _ = make_inference(params, deterministic=True)(jnp.asarray(obs, jnp.float32), key)
+        return jnp.clip(action, -1.0, 1.0)
+
+    return apply
+
+
+def make_policy_fn(spec: dict[str, Any], params) -> Callable[[jax.Array], jax.Array]:
+    """Deterministic, jittable policy obs (..., OBS_SIZE) -> action (..., 3) in [-1, 1]."""
+    apply = make_apply_fn(spec)
+    return functools.partial(apply, params)
+
+
+def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
+    """jitted (params, env_params, key) -> per-episode results of ``num_episodes``
+    fresh episodes (see evaluation.rollout); compiled once for all checkpoints."""
+    from dronegates_jax.evaluation import rollout
+
+    apply = make_apply_fn(spec)
+
+    @jax.jit
+    def run(params, env_params, key):
+        return rollout(functools.partial(apply, params), env_params, key, num_episodes, horizon)
+
+    return run
+
+
+# --- parameters on disk ------------------------------------------------------------
+
+
+def params_template(spec: dict[str, Any], seed: int = 0):
+    """(normaliser state, policy params, value params) with the right shapes."""
+    from brax.training.acme import running_statistics, specs
+
+    nets = network_factory(spec)(core.OBS_SIZE, 3)
+    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
+    norm = running_statistics.init_state(specs.Array((core.OBS_SIZE,), jnp.dtype("float32")))
+    return norm, nets.policy_network.init(k1), nets.value_network.init(k2)
+
+
+def params_to_bytes(params) -> bytes:
+    return serialization.msgpack_serialize(serialization.to_state_dict(
+        {"normalizer": params[0], "policy": params[1], "value": params[2]}))
+
+
+def params_from_bytes(data: bytes, spec: dict[str, Any], where: str = "parameters"):
+    """Parameters from msgpack bytes, checked leaf by leaf against the shapes
+    the config implies; raises RunError with a one-line message."""
+    try:
+        raw = serialization.msgpack_restore(data)
+    except Exception as err:  # msgpack raises several types for bad bytes
+        raise RunError(f"{where} is not a readable msgpack parameter file ({type(err).__name__}); "
+                       "re-run train.py or point --run at a complete run") from None
+    if not isinstance(raw, dict) or set(raw) != {"normalizer", "policy", "value"}:
+        raise RunError(f"{where} does not hold (normalizer, policy, value) parameters; re-run train.py")
+    template = params_template(spec)
+    t_state = serialization.to_state_dict({"normalizer": template[0], "policy": template[1], "value": template[2]})
+    t_flat = _flatten(t_state)
+    r_flat = _flatten(raw)
+    if set(t_flat) != set(r_flat):
+        missing = sorted(set(t_flat) - set(r_flat))[:3]
+        raise RunError(f"{where} does not match config.json's network (missing {missing}); "
+                       "the config and parameters come from different runs")
+    for k, v in t_flat.items():
+        if np.shape(r_flat[k]) != np.shape(v):
+            raise RunError(f"{where}: {k} has shape {np.shape(r_flat[k])} but config.json's network needs "
+                           f"{np.shape(v)}; the config and parameters come from different runs")
+    state = serialization.from_state_dict({"normalizer": template[0], "policy": template[1],
+                                           "value": template[2]}, raw)
+    return state["normalizer"], state["policy"], state["value"]
+
+
+def _flatten(tree, prefix=""):
+    out = {}
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            out.update(_flatten(v, f"{prefix}/{k}"))
+    else:
+        out[prefix] = tree
+    return out
+
+
+# --- runs ----------------------------------------------------------------------------
+
+
+class RunError(ValueError):
+    """A run folder that cannot be loaded, with a one-line message saying why."""
+
+
+def env_params_to_json(params: EnvParams) -> dict[str, Any]:
+    out = {}
+    for f in dataclasses.fields(params):
+        v = getattr(params, f.name)
+        out[f.name] = v if isinstance(v, str) else np.asarray(v).tolist()
+    return out
+
+
+def env_params_from_json(d: dict[str, Any]) -> EnvParams:
+    names = {f.name for f in dataclasses.fields(EnvParams)}
+    unknown = set(d) - names
+    if unknown:
+        raise RunError(f"config.json has unknown env parameters {sorted(unknown)}; it comes from another version")
+    kw = {k: (v if k == "obs_mode" else np.asarray(v, np.float32)) for k, v in d.items()}
+    return EnvParams(**kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """A trained run loaded from its folder."""
+
+    path: Path
+    config: dict[str, Any]
+    env_params: EnvParams
+    params: Any
+    policy: Callable[[jax.Array], jax.Array]
+    summary: dict[str, Any] | None
+
+    def snapshots(self) -> list[tuple[int, Callable[[jax.Array], jax.Array]]]:
+        """(env step, policy) of every intermediate snapshot, in order of steps."""
+        out = []
+        spec = self.config["spec"]
+        for f in sorted((self.path / SNAPSHOT_DIR).glob("step_*.msgpack")):
+            params = params_from_bytes(f.read_bytes(), spec, where=str(f))
+            out.append((int(f.stem.split("_")[1]), make_policy_fn(spec, params)))
+        return out
+
+
+def load_run(path: str | Path) -> Run:
+    """Loads what train.py wrote. ``run.policy(obs)`` is jittable and
+    deterministic, for a single observation (OBS_SIZE,) or a batch (N, OBS_SIZE);
+    ``run.env_params`` is the EnvParams it was trained with."""
+    path = Path(path)
+    if not path.is_dir():
+        raise RunError(f"run folder {path} does not exist; train one with train.py or pass --run")
+    cfg_file, pol_file = path / CONFIG_FILE, path / POLICY_FILE
+    if not cfg_file.is_file():
+        raise RunError(f"{cfg_file} is missing; {path} is not a complete run folder")
+    if not pol_file.is_file():
+        raise RunError(f"{pol_file} is missing; the run was interrupted before its first checkpoint")
+    try:
+        config = read_json(cfg_file)
+        spec, env_json = config["spec"], config["env_params"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise RunError(f"{cfg_file} is not a valid run config ({err}); re-run train.py") from None
+    try:
+        env_params = env_params_from_json(env_json).validate()
+    except ValueError as err:
+        raise RunError(f"{cfg_file}: {err}") from None
+    params = params_from_bytes(pol_file.read_bytes(), spec, where=str(pol_file))
+    summary = None
+    if (path / SUMMARY_FILE).is_file():
+        try:
+            summary = read_json(path / SUMMARY_FILE)
+        except ValueError:
+            summary = None
+    return Run(path=path, config=config, env_params=env_params, params=params,
+               policy=make_policy_fn(spec, params), summary=summary)
+
+
+# --- compilation cache and timing -------------------------------------------------------
+
+DEFAULT_CACHE = Path.home() / ".cache" / "dronegates_jax" / "xla"
+
+
+def enable_compile_cache(path: str | Path | None = None) -> Path | None:
+    """Turns on JAX's persistent compilation cache (a second run of the same
+    shapes loads instead of compiling). ``path`` None uses $DRONEGATES_JAX_CACHE
+    or ~/.cache/dronegates_jax/xla; the value "off" disables it."""
+    import os
+
+    choice = str(path) if path is not None else os.environ.get("DRONEGATES_JAX_CACHE", str(DEFAULT_CACHE))
+    if choice.lower() in ("off", "none", "0", ""):
+        return None
+    cache = Path(choice).expanduser()
+    cache.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    # Everything, even sub-second programs: Brax's setup runs dozens of small
+    # jitted helpers whose compiles add up to seconds.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return cache
+
+
+class CompileTimer:
+    """Sums the seconds JAX spends compiling (XLA backend compile events)."""
+
+    def __init__(self):
+        self.seconds = 0.0
+        from jax import monitoring
+
+        monitoring.register_event_duration_secs_listener(self._on_event)
+
+    def _on_event(self, event: str, duration: float, **_):
+        if event.endswith("backend_compile_duration"):
+            self.seconds += duration
+
+
+# --- training ----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Progress:
+    """What a progress callback receives: env steps done, of total planned."""
+
+    env_steps: int
+    total_steps: int
+    wall_seconds: float
+    metrics: dict[str, float]
+
+
+def _env_params(config: TrainConfig, spec: dict[str, Any]) -> EnvParams:
+    return EnvParams(obs_mode=config.obs_mode, **spec.get("env", {})).validate()
+
+
+def plan_epochs(config: TrainConfig, spec: dict[str, Any]) -> tuple[int, int]:
+    """(Brax's num_evals, env steps it will run). Brax rounds num_timesteps up
+    to a whole number of training steps in each of num_evals - 1 epochs; pick
+    the epoch count nearest ``config.num_epochs`` whose overshoot stays within
+    2 % (plus one training step), else the one that overshoots least."""
+    per_step = spec["batch_size"] * spec["unroll_length"] * spec["num_minibatches"]
+
+    def steps(num_evals):
+        epochs = max(num_evals - 1, 1)
+        return epochs * math.ceil(config.timesteps / (epochs * per_step)) * per_step
+
+    want = config.num_epochs + 1
+    slack = 1.02 * config.timesteps + per_step  # overshoot we accept to keep the epochs asked for
+    candidates = range(max(2, want // 2), 2 * want + 1)
+    best = min(candidates, key=lambda n: (steps(n) > slack, abs(n - want), steps(n)))
+    return best, steps(best)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    summary: dict[str, Any]  # also in summary.json
+    params: Any  # (normaliser, policy, value), as in policy.msgpack
+    spec: dict[str, Any]  # the resolved preset
+    env_params: EnvParams
+
+
+def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], None] | None = None,
+          compile_cache: str | Path | None = None) -> TrainResult:
+    """Trains a policy with Brax PPO and writes the run folder ``out``.
+
+    On KeyboardInterrupt the last epoch's checkpoint stays loadable,
+    summary.json records the interruption, and the KeyboardInterrupt is
+    re-raised."""
+    from dronegates_jax.cli import quiet_stdout
+
+    with quiet_stdout():
+        from brax.training.agents.ppo import train as ppo
+
+        from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
+        from dronegates_jax.evaluation import summarize
+
+    t_start = time.perf_counter()
+    spec = config.resolved()
+    if config.devices > jax.local_device_count():
+        raise ConfigError(f"--devices {config.devices} asks for more devices than the {jax.local_device_count()} "
+                          "available; use at most that many")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = enable_compile_cache(compile_cache)
+    timer = CompileTimer()
+    env_params = _env_params(config, spec)
+    env = DroneGatesEnv(env_params)
+    num_evals, total = plan_epochs(config, spec)
+    write_json(out / CONFIG_FILE, {
+        "train": dataclasses.asdict(config), "spec": {k: (list(v) if isinstance(v, tuple) else v)
+                                                     for k, v in spec.items()},
+        "env_params": env_params_to_json(env_params), "planned_env_steps": total,
+        "versions": _versions(), "compile_cache": str(cache) if cache else None,
+    })
+
+    rows: list[dict[str, float]] = []
+    state = {"snap_steps": _snapshot_steps(total, config.snapshots), "checkpoint_step": None}
+    horizon = int(env_params.max_steps)
+    # Progress comes from fresh evaluation episodes at every epoch boundary
+    # (not from Brax's per-step training-metrics callback: a host callback
+    # makes the training program uncacheable and syncs the host every step).
+    probe = make_evaluator(spec, PROBE_EPISODES, horizon)
+    probe_key = jax.random.PRNGKey(20_000 + config.seed)
+
+    def on_params(step, make_policy, params):
+        step = int(step)
+        if step == 0:
+            return
+        data = params_to_bytes(params)
+        atomic_write_bytes(out / POLICY_FILE, data)
+        state["checkpoint_step"] = step
+        while state["snap_steps"] and step >= state["snap_steps"][0]:
+            state["snap_steps"].pop(0)
+            atomic_write_bytes(out / SNAPSHOT_DIR / f"step_{step:09d}.msgpack", data)
+        res = {k: np.asarray(v) for k, v in probe(params, env_params, probe_key).items()}
+        wall = time.perf_counter() - t_start
+        row = {"env_steps": step, "wall_seconds": round(wall, 3),
+               "episode_reward": float(res["return"].mean()), "episode_reward_std": float(res["return"].std()),
+               "episode_length": float(res["length"].mean()), "episode_length_std": float(res["length"].std()),
+               "success_rate": float(res["success"].mean()), "gates_passed": float(res["gates_passed"].mean()),
+               "steps_per_s": round(step / wall, 1)}
+        rows.append(row)
+        _write_metrics(out / METRICS_FILE, rows)
+        if progress is not None:
+            progress(Progress(step, total, wall, row))
+
+    interrupted = False
+    try:
+        _, params, _ = ppo.train(
+            env, num_timesteps=config.timesteps, num_envs=config.num_envs, episode_length=env.episode_length,
+            wrap_env_fn=wrap_for_training, max_devices_per_host=config.devices, seed=config.seed,
+            learning_rate=spec["learning_rate"], discounting=spec["discounting"], gae_lambda=spec["gae_lambda"],
+            clipping_epsilon=spec["clipping_epsilon"], entropy_cost=spec["entropy_cost"],
+            normalize_advantage=spec["normalize_advantage"], max_grad_norm=spec["max_grad_norm"],
+            vf_loss_coefficient=spec["vf_loss_coefficient"], reward_scaling=spec["reward_scaling"],
+            unroll_length=spec["unroll_length"], batch_size=spec["batch_size"],
+            num_minibatches=spec["num_minibatches"], num_updates_per_batch=spec["num_updates_per_batch"],
+            normalize_observations=spec["normalize_observations"], network_factory=network_factory(spec),
+            num_evals=num_evals, run_evals=False, policy_params_fn=on_params)
+        atomic_write_bytes(out / POLICY_FILE, params_to_bytes(params))
+    except KeyboardInterrupt:
+        interrupted = True
+    train_seconds = time.perf_counter() - t_start
+    _write_metrics(out / METRICS_FILE, rows)
+    summary: dict[str, Any] = {"interrupted": interrupted, "env_steps": state["checkpoint_step"] or 0,
+                               "planned_env_steps": total, "train_seconds": round(train_seconds, 2),
+                               "compile_seconds": round(timer.seconds, 2)}
+    if rows:
+        from dronegates_jax import plots
+
+        plots.training_curve(rows, out / "training_curve.png")
+    if interrupted:
+        summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
+        write_json(out / SUMMARY_FILE, summary)
+        raise KeyboardInterrupt
+    summary["env_steps"] = total
+    # Fresh episodes through the core env at the trained speeds, never seen in training.
+    t_eval = time.perf_counter()
+    final = make_evaluator(spec, config.eval_episodes, horizon)
+    summary.update(summarize(final(params, env_params, jax.random.PRNGKey(10_000 + config.seed))))
+    summary["eval_seconds"] = round(time.perf_counter() - t_eval, 2)
+    summary["steps_per_s"] = round(total / max(train_seconds, 1e-9))
+    summary["compile_seconds"] = round(timer.seconds, 2)
+    summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
+    write_json(out / SUMMARY_FILE, summary)
+    return TrainResult(summary=summary, params=params, spec=spec, env_params=env_params)
+
+
+def _snapshot_steps(total: int, n: int) -> list[int]:
+    return [int(total * (i + 1) / (n + 1)) for i in range(n)]
+
+
+def _write_metrics(path: Path, rows: list[dict[str, float]]) -> None:
+    cols = ["env_steps", "wall_seconds", "episode_reward", "episode_reward_std", "episode_length",
+            "episode_length_std", "success_rate", "gates_passed", "steps_per_s"]
+    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
+                                for r in rows]
+    from dronegates_jax.io import atomic_write_text
+
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import version
+
+    return {name: version(name) for name in ("jax", "jaxlib", "brax", "flax", "optax")}

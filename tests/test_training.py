@@ -1,0 +1,145 @@
+"""Training: a reduced run must learn, the run folder round-trips through
+load_run exactly, an interruption leaves a loadable checkpoint, and train.py
+rejects bad flags with one line and exit status 2."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import dronegates_jax as dg
+from dronegates_jax.training import (PROBE_EPISODES, ConfigError, RunError, TrainConfig, load_run,
+                                     make_evaluator, make_policy_fn, train)
+from dronegates_jax.evaluation import summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(num_envs=256, timesteps=100_000, seed=0, eval_episodes=512, num_epochs=4)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    return out, train(TrainConfig(**SMALL), out, compile_cache="off")
+
+
+def test_reduced_run_learns(trained):
+    out, result = trained
+    s = result.summary
+    # An untrained policy passes no gate in 99 % of episodes and never finishes.
+    untrained = make_evaluator(result.spec, 512, 200)
+    from dronegates_jax.training import params_template
+
+    base = summarize(untrained(params_template(result.spec), result.env_params, jax.random.PRNGKey(1)))
+    assert base["success_rate"] <= 0.01
+    assert s["success_rate"] >= 0.25, s  # measured 0.56 for this setting and seed
+    assert s["mean_gates_passed"] > 1.5
+    assert s["env_steps"] >= SMALL["timesteps"] and not s["interrupted"]
+
+
+def test_run_folder_contents(trained):
+    out, result = trained
+    for name in ["config.json", "policy.msgpack", "metrics.csv", "summary.json", "training_curve.png"]:
+        assert (out / name).is_file(), name
+    assert len(list((out / "snapshots").glob("step_*.msgpack"))) >= 2
+    summary = json.loads((out / "summary.json").read_text())
+    assert 0.0 <= summary["success_rate"] <= 1.0
+    for key in ["reward_per_action", "mean_episode_length", "env_steps", "wall_seconds", "compile_seconds"]:
+        assert key in summary
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("env_steps,wall_seconds,episode_reward")
+    steps = [int(r.split(",")[0]) for r in rows[1:]]
+    assert steps == sorted(steps) and steps[-1] == summary["env_steps"]
+    assert not any(p.suffix == ".pkl" for p in out.rglob("*"))
+
+
+def test_load_run_reproduces_the_trained_policy_exactly(trained):
+    out, result = trained
+    run = load_run(out)
+    obs, _ = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(3), 64), run.env_params)
+    for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(result.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bit for bit
+    expect = jax.jit(make_policy_fn(result.spec, result.params))(obs)
+    np.testing.assert_array_equal(np.asarray(jax.jit(run.policy)(obs)), np.asarray(expect))
+    # a single observation, eagerly (XLA may differ in the last bit from the jitted batch)
+    np.testing.assert_allclose(np.asarray(run.policy(obs[0])), np.asarray(expect[0]), atol=1e-6)
+    assert np.all(np.abs(np.asarray(expect)) <= 1.0)
+    assert run.env_params.obs_mode == "imm" and float(run.env_params.penalty_timeout) == -100.0
+    # Independent of the trainer: the loaded policy through the core env on fresh
+    # episodes gives the same success rate as summary.json (same keys, same episodes).
+    final = make_evaluator(run.config["spec"], SMALL["eval_episodes"], 200)
+    again = summarize(final(run.params, run.env_params, jax.random.PRNGKey(10_000 + SMALL["seed"])))
+    assert again["success_rate"] == result.summary["success_rate"]
+
+
+def test_snapshots_load_in_order(trained):
+    out, _ = trained
+    snaps = load_run(out).snapshots()
+    steps = [s for s, _ in snaps]
+    assert steps == sorted(steps) and len(steps) >= 2
+    obs = jnp.zeros((2, dg.OBS_SIZE))
+    assert snaps[0][1](obs).shape == (2, 3)
+
+
+def test_interrupted_run_leaves_a_loadable_checkpoint(tmp_path):
+    calls = []
+
+    def stop_at_second_epoch(p):
+        calls.append(p.env_steps)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(TrainConfig(**{**SMALL, "timesteps": 60_000, "num_epochs": 6}), tmp_path,
+              progress=stop_at_second_epoch, compile_cache="off")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["env_steps"] == calls[-1]
+    run = load_run(tmp_path)
+    assert run.policy(jnp.zeros(dg.OBS_SIZE)).shape == (3,)
+
+
+@pytest.mark.parametrize("change,needle", [
+    (dict(num_envs=0), "--num-envs must be a positive"),
+    (dict(num_envs=100), "minibatches"),
+    (dict(timesteps=-5), "--timesteps must be a positive"),
+    (dict(obs_mode="kalman"), "--obs-mode 'kalman' is unknown"),
+    (dict(preset="slow"), "--preset 'slow' is unknown"),
+    (dict(num_envs=1000, preset="paper"), "power of two"),
+])
+def test_config_errors(change, needle):
+    with pytest.raises(ConfigError, match=needle):
+        TrainConfig(**change).resolved()
+
+
+def test_load_run_errors(tmp_path, trained):
+    out, _ = trained
+    with pytest.raises(RunError, match="does not exist"):
+        load_run(tmp_path / "nope")
+    (tmp_path / "a").mkdir()
+    with pytest.raises(RunError, match="config.json is missing"):
+        load_run(tmp_path / "a")
+
+
+def run_cli(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True,
+                          cwd=cwd, timeout=120)
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--num-envs", "0"], "--num-envs must be a positive integer"),
+    (["--timesteps", "-100"], "--timesteps must be a positive integer"),
+    (["--num-envs", "100"], "cannot be split"),
+    (["--obs-mode", "kalman"], "--obs-mode 'kalman' is unknown"),
+    (["--preset", "turbo"], "--preset 'turbo' is unknown"),
+    (["--devices", "64"], "--devices 64"),
+])
+def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
+    res = run_cli(*args, "--out", str(tmp_path / "r"))
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
