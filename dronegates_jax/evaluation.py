@@ -23,13 +23,19 @@ EQ6_TERMS = ("r_gate", "r_forward", "r_complete", "r_collision", "r_time")
 
 
 def rollout(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: int, horizon: int,
-            record: bool = False) -> dict[str, jax.Array]:
+            record: bool = False, pred_error: bool = True) -> dict[str, jax.Array]:
     """Per-episode results (arrays of shape (num_episodes,)) after ``horizon``
     steps (static; at least ``max_steps`` for every episode to end); with
     ``record`` also per-step traces (T, num_episodes, ...) of position, action,
-    reward, gate centres, predicted centre and prediction error."""
+    reward, gate centres, predicted centre and prediction error.
+
+    ``pred_error`` (static): also average the prediction's error at the
+    crossing time. Its truth rolls the active gate up to max_horizon steps
+    ahead at every step, which costs several env steps' worth; without it
+    that computation is dropped from the program (pred_error is then NaN)."""
     k_reset, k_steps = jax.random.split(key)
     obs, state = jax.vmap(core.reset, in_axes=(0, None))(jax.random.split(k_reset, num_episodes), params)
+    start = state
     vstep = jax.vmap(core.step, in_axes=(0, 0, 0, None))
 
     def body(carry, k):
@@ -39,13 +45,15 @@ def rollout(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: int
         obs, state, reward, done, info = vstep(jax.random.split(k, num_episodes), state, action, params)
         counted = live & (state.gates_passed < params.num_gates)
         eq6 = sum(info[name] for name in EQ6_TERMS)
-        carry = (obs, state, ret + reward, ret6 + eq6, err_sum + jnp.where(counted, info["pred_error"], 0.0),
-                 err_n + counted)
+        err = jnp.where(counted, info["pred_error"], 0.0) if pred_error else err_sum * 0.0
+        carry = (obs, state, ret + reward, ret6 + eq6, err_sum + err, err_n + counted)
         trace = None
         if record:
+            box_yz = jnp.asarray(params.box_size)[1:]
             trace = {"pos": state.pos, "action": jnp.clip(action, -1, 1), "reward": reward, "live": live,
-                     "gates": state.gates.pos, "pred": obs[:, 10:12], "pred_error": info["pred_error"],
-                     "pred_error_rel": info["pred_error_rel"], "gates_passed": state.gates_passed}
+                     "gates": state.gates.pos, "pred": (obs[:, 10:12] + 1.0) / 2.0 * box_yz,
+                     "pred_error": info["pred_error"], "pred_error_rel": info["pred_error_rel"],
+                     "gates_passed": state.gates_passed, "horizon": info["horizon"]}
         return carry, trace
 
     zeros = jnp.zeros(num_episodes, jnp.float32)
@@ -70,10 +78,11 @@ def rollout(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: int
         "success": state.success, "outcome": state.outcome, "return": ret, "return_eq6": ret6, "length": length,
         "gates_passed": state.gates_passed, "feasible": core.trajectory.is_feasible(
             state.path, params.max_accel, params.max_jerk_rms),
-        "pred_error": err_sum / jnp.maximum(err_n, 1.0),
+        "pred_error": err_sum / jnp.maximum(err_n, 1.0) if pred_error else jnp.full_like(err_sum, jnp.nan),
     }
     if record:
         out["trace"] = trace
+        out["start_pos"], out["start_gates"] = start.pos, start.gates.pos
     return out
 
 
@@ -99,11 +108,97 @@ def summarize(results: dict[str, jax.Array]) -> dict[str, float]:
     return out
 
 
-def evaluate(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: int = 1024) -> dict[str, float]:
-    """Success rate, reward per action (eq. 18), mean return (eq. 17), mean
-    episode length, gates passed, how episodes ended (ended_success,
+def summarize_batches(results: dict[str, jax.Array], batches: int) -> dict[str, float]:
+    """``summarize`` of all episodes, plus ``<metric>_std``: the std of each
+    metric over ``batches`` equal slices of the episodes (its spread for one run)."""
+    r = {k: np.asarray(v) for k, v in results.items() if k != "trace"}
+    n = r["success"].shape[-1]
+    batches = max(1, min(batches, n))
+    per = n // batches
+    out = summarize(r)
+    parts = [summarize({k: v[..., i * per:(i + 1) * per] for k, v in r.items()}) for i in range(batches)]
+    for key in [k for k in out if k != "episodes"]:
+        out[f"{key}_std"] = float(np.std([p[key] for p in parts]))
+    out["batches"] = batches
+    return out
+
+
+def across_runs(results: list[dict[str, float]]) -> dict[str, float]:
+    """Mean of each metric over runs (e.g. training seeds) and ``<metric>_std`` across them."""
+    keys = [k for k in results[0] if not k.endswith("_std") and k not in ("episodes", "batches")]
+    out: dict[str, float] = {"runs": len(results), "episodes": int(sum(r["episodes"] for r in results))}
+    for k in keys:
+        vals = [r[k] for r in results]
+        out[k] = float(np.mean(vals))
+        out[f"{k}_std"] = float(np.std(vals))
+    return out
+
+
+def evaluate(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: int = 1024,
+             batches: int = 8) -> dict[str, float]:
+    """Fresh episodes of ``policy`` through the core env.
+
+    Returns success rate, reward per action (eq. 18), mean return (eq. 17),
+    mean episode length, gates passed, how episodes ended (ended_success,
     ended_boundary, ended_missed_gate, ended_timeout, ended_infeasible), the
-    prediction's mean error at crossing time (m) and the feasible fraction."""
+    prediction's mean error at crossing time (m), the feasible fraction, and
+    for each its std over ``batches`` equal slices of the episodes."""
     params.validate()
     run = jax.jit(rollout, static_argnums=(0, 3, 4))
-    return summarize(run(policy, params, key, num_episodes, int(params.max_steps)))
+    return summarize_batches(run(policy, params, key, num_episodes, int(params.max_steps)), batches)
+
+
+# --- speed sweep (Figure 9) --------------------------------------------------------------
+
+
+def speed_grid(params: EnvParams, drone_mults, gate_mults) -> EnvParams:
+    """EnvParams with a leading axis over every (gate, drone) pair, row-major in
+    gate multiplier: cell i is (gate_mults[i // len(drone_mults)], drone_mults[i % len(drone_mults)])."""
+    d, g = np.meshgrid(np.asarray(drone_mults, np.float32), np.asarray(gate_mults, np.float32))
+    d, g = d.ravel(), g.ravel()
+    return jax.vmap(lambda dm, gm: params.replace(drone_speed_mult=dm, gate_speed_mult=gm))(
+        jnp.asarray(d), jnp.asarray(g))
+
+
+def make_sweep_fn(policy: Policy, num_episodes: int, horizon: int):
+    """jitted (grid params with leading axis C, keys (C, 2)) -> per-episode results
+    (C, num_episodes): one compile for any chunk of C cells."""
+    def one(p, k):
+        return rollout(policy, p, k, num_episodes, horizon, pred_error=False)
+
+    return jax.jit(jax.vmap(one))
+
+
+def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, gate_mults,
+                num_episodes: int = 1024, batches: int = 8, chunk: int | None = None,
+                progress: Callable[[int, int], None] | None = None) -> list[dict[str, float]]:
+    """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
+
+    The grid is vmapped over EnvParams, ``chunk`` cells per call (default: one
+    row of drone multipliers), every call the same shape, so the whole grid
+    compiles once. Returns one row per cell with drone_speed_mult,
+    gate_speed_mult and the metrics of ``summarize_batches``."""
+    params.validate()
+    grid = speed_grid(params, drone_mults, gate_mults)
+    cells = len(drone_mults) * len(gate_mults)
+    chunk = chunk or len(drone_mults)
+    horizon = int(params.max_steps)
+    fn = make_sweep_fn(policy, num_episodes, horizon)
+    keys = jax.random.split(key, cells)
+    rows = []
+    padded = -(-cells // chunk) * chunk
+    idx = np.minimum(np.arange(padded), cells - 1)  # pad the last chunk by repeating a cell
+    for start in range(0, padded, chunk):
+        sel = idx[start:start + chunk]
+        res = fn(jax.tree.map(lambda a: a[sel], grid), keys[sel])
+        res = {k: np.asarray(v) for k, v in res.items()}
+        for j, cell in enumerate(sel):
+            if start + j >= cells:
+                break
+            row = {"drone_speed_mult": float(np.asarray(grid.drone_speed_mult)[cell]),
+                   "gate_speed_mult": float(np.asarray(grid.gate_speed_mult)[cell])}
+            row.update(summarize_batches({k: v[j] for k, v in res.items()}, batches))
+            rows.append(row)
+        if progress is not None:
+            progress(min(start + chunk, cells), cells)
+    return rows

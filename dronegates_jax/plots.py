@@ -64,3 +64,52 @@ def training_curve(rows: Sequence[dict], path: str | Path, window: int = 3) -> P
     ax3.set_xlabel("environment steps")
     ax3.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def sweep_heatmap(rows: Sequence[dict], drone_mults, gate_mults, path: str | Path) -> Path:
+    """Figure 9: success rate (%) for every drone x gate speed multiplier, each
+    cell annotated "mean ± std", darker green = higher success."""
+    drone_mults, gate_mults = list(drone_mults), list(gate_mults)
+    mean = np.full((len(gate_mults), len(drone_mults)), np.nan)
+    std = np.full_like(mean, np.nan)
+    for r in rows:
+        i, j = gate_mults.index(r["gate_speed_mult"]), drone_mults.index(r["drone_speed_mult"])
+        mean[i, j], std[i, j] = 100 * r["success_rate"], 100 * r["success_rate_std"]
+    fig, ax = plt.subplots(figsize=(1.2 * len(drone_mults) + 2.5, 0.9 * len(gate_mults) + 1.8))
+    im = ax.imshow(mean, cmap="Greens", vmin=0, vmax=100, origin="lower", aspect="auto")
+    for i in range(len(gate_mults)):
+        for j in range(len(drone_mults)):
+            color = "white" if mean[i, j] > 60 else "black"
+            ax.text(j, i + 0.08, f"{mean[i, j]:.1f}", ha="center", va="center", color=color, fontsize=10)
+            ax.text(j, i - 0.22, f"± {std[i, j]:.1f}", ha="center", va="center", color=color, fontsize=7)
+    ax.set_xticks(range(len(drone_mults)), [f"{m:g}" for m in drone_mults])
+    ax.set_yticks(range(len(gate_mults)), [f"{m:g}" for m in gate_mults])
+    ax.set_xlabel("drone speed multiplier (× nominal v_max = [0.15, 0.10, 0.10] m/s)")
+    ax.set_ylabel("gate speed multiplier (× 0.03 m/s)")
+    ax.set_title("Success rate [%] by drone and gate speed")
+    fig.colorbar(im, ax=ax, label="success rate [%]")
+    return _save(fig, path)
+
+
+def render_state(state, params, size=(6.4, 3.2), dpi=80) -> np.ndarray:
+    """An RGB image (H, W, 3) uint8 of one state: top (x-y) and side (x-z)
+    views with the drone, the gates (active one black) and the box."""
+    fig, (top, side) = plt.subplots(1, 2, figsize=size, dpi=dpi)
+    box = np.asarray(params.box_size)
+    pos, gates = np.asarray(state.pos), np.asarray(state.gates.pos)
+    passed, r = int(state.gates_passed), float(params.gate_radius)
+    for ax, k, name in ((top, 1, "y"), (side, 2, "z")):
+        for g in range(gates.shape[0]):
+            x, c = float(np.asarray(params.gate_x)[g]), gates[g, k - 1]
+            ax.plot([x, x], [c - r, c + r], color="black" if g == passed else "grey", lw=3)
+        ax.plot(pos[0], pos[k], "o", color="tab:blue")
+        ax.set_xlim(0, box[0])
+        ax.set_ylim(0, box[k])
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel(f"{name} [m]")
+    top.set_title(f"step {int(state.steps)}, gates passed {passed}", fontsize=9)
+    fig.tight_layout()
+    fig.canvas.draw()
+    image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return image

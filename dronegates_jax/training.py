@@ -27,12 +27,18 @@ import numpy as np
 from flax import serialization
 
 from dronegates_jax import env as core
+from dronegates_jax.cli import quiet_stdout
 from dronegates_jax.io import atomic_write_bytes, read_json, write_json
 from dronegates_jax.params import OBS_MODES, EnvParams
 
+with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
+    from brax.training.acme import running_statistics, specs
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as ppo
+
 CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
 SNAPSHOT_DIR = "snapshots"
-PROBE_EPISODES = 64  # fresh evaluation episodes at every epoch boundary
+PROBE_EPISODES = 128  # fresh evaluation episodes at every epoch boundary (and the final chunk size)
 
 # --- presets -------------------------------------------------------------------
 
@@ -139,8 +145,6 @@ class TrainConfig:
 def network_factory(spec: dict[str, Any]) -> Callable:
     """Brax ``network_factory`` for a resolved preset: hidden sizes, activation,
     action distribution, initialisation and the initial forward bias."""
-    from brax.training.agents.ppo import networks as ppo_networks
-
     kw = dict(policy_hidden_layer_sizes=tuple(spec["hidden"]), value_hidden_layer_sizes=tuple(spec["hidden"]),
               activation=ACTIVATIONS[spec["activation"]], distribution_type=spec["distribution"])
     if spec["distribution"] == "normal":
@@ -178,9 +182,6 @@ def network_factory(spec: dict[str, Any]) -> Callable:
 def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
     """Deterministic, jittable apply(params, obs (..., OBS_SIZE)) -> action in [-1, 1].
     Parameters are an argument, so one compile serves every checkpoint."""
-    from brax.training.acme import running_statistics
-    from brax.training.agents.ppo import networks as ppo_networks
-
     preprocess = running_statistics.normalize if spec["normalize_observations"] else None
     nets = network_factory(spec)(core.OBS_SIZE, 3, preprocess_observations_fn=preprocess)
     make_inference = ppo_networks.make_inference_fn(nets)
@@ -199,6 +200,20 @@ def make_policy_fn(spec: dict[str, Any], params) -> Callable[[jax.Array], jax.Ar
     return functools.partial(apply, params)
 
 
+def evaluate_params(evaluator, params, env_params: EnvParams, key: jax.Array, num_episodes: int) -> dict:
+    """``summarize`` over ``num_episodes`` fresh episodes, run as chunks of the
+    evaluator's batch (rounded up to whole chunks), each chunk with its own key."""
+    from dronegates_jax.evaluation import summarize
+
+    chunks = []
+    k = 0
+    while sum(int(np.asarray(c["success"]).size) for c in chunks) < num_episodes:
+        chunks.append({n: np.asarray(v) for n, v in evaluator(params, env_params, jax.random.fold_in(key, k)).items()})
+        k += 1
+    merged = {n: np.concatenate([c[n] for c in chunks])[:max(num_episodes, 1)] for n in chunks[0]}
+    return summarize(merged)
+
+
 def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
     """jitted (params, env_params, key) -> per-episode results of ``num_episodes``
     fresh episodes (see evaluation.rollout); compiled once for all checkpoints."""
@@ -208,7 +223,7 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
 
     @jax.jit
     def run(params, env_params, key):
-        return rollout(functools.partial(apply, params), env_params, key, num_episodes, horizon)
+        return rollout(functools.partial(apply, params), env_params, key, num_episodes, horizon, pred_error=False)
 
     return run
 
@@ -218,8 +233,6 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
 
 def params_template(spec: dict[str, Any], seed: int = 0):
     """(normaliser state, policy params, value params) with the right shapes."""
-    from brax.training.acme import running_statistics, specs
-
     nets = network_factory(spec)(core.OBS_SIZE, 3)
     k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
     norm = running_statistics.init_state(specs.Array((core.OBS_SIZE,), jnp.dtype("float32")))
@@ -433,13 +446,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     On KeyboardInterrupt the last epoch's checkpoint stays loadable,
     summary.json records the interruption, and the KeyboardInterrupt is
     re-raised."""
-    from dronegates_jax.cli import quiet_stdout
-
-    with quiet_stdout():
-        from brax.training.agents.ppo import train as ppo
-
-        from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
-        from dronegates_jax.evaluation import summarize
+    from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
 
     t_start = time.perf_counter()
     spec = config.resolved()
@@ -521,13 +528,15 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         write_json(out / SUMMARY_FILE, summary)
         raise KeyboardInterrupt
     summary["env_steps"] = total
-    # Fresh episodes through the core env at the trained speeds, never seen in training.
+    # Fresh episodes through the core env at the trained speeds, never seen in
+    # training, in chunks of the probe's shape (one program to trace and compile).
     t_eval = time.perf_counter()
-    final = make_evaluator(spec, config.eval_episodes, horizon)
-    summary.update(summarize(final(params, env_params, jax.random.PRNGKey(10_000 + config.seed))))
+    summary.update(evaluate_params(probe, params, env_params, jax.random.PRNGKey(10_000 + config.seed),
+                                   config.eval_episodes))
     summary["eval_seconds"] = round(time.perf_counter() - t_eval, 2)
     summary["steps_per_s"] = round(total / max(train_seconds, 1e-9))
     summary["compile_seconds"] = round(timer.seconds, 2)
+    summary["peak_rss_mb"] = _peak_rss_mb()
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
     write_json(out / SUMMARY_FILE, summary)
     return TrainResult(summary=summary, params=params, spec=spec, env_params=env_params)
@@ -545,6 +554,12 @@ def _write_metrics(path: Path, rows: list[dict[str, float]]) -> None:
     from dronegates_jax.io import atomic_write_text
 
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _peak_rss_mb() -> float:
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # KiB on Linux
 
 
 def _versions() -> dict[str, str]:

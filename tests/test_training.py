@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax.training import (PROBE_EPISODES, ConfigError, RunError, TrainConfig, load_run,
-                                     make_evaluator, make_policy_fn, train)
+from dronegates_jax.training import (PROBE_EPISODES, ConfigError, RunError, TrainConfig, evaluate_params,
+                                     load_run, make_evaluator, make_policy_fn, train)
 from dronegates_jax.evaluation import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -71,9 +71,11 @@ def test_load_run_reproduces_the_trained_policy_exactly(trained):
     assert run.env_params.obs_mode == "imm" and float(run.env_params.penalty_timeout) == -100.0
     # Independent of the trainer: the loaded policy through the core env on fresh
     # episodes gives the same success rate as summary.json (same keys, same episodes).
-    final = make_evaluator(run.config["spec"], SMALL["eval_episodes"], 200)
-    again = summarize(final(run.params, run.env_params, jax.random.PRNGKey(10_000 + SMALL["seed"])))
+    final = make_evaluator(run.config["spec"], PROBE_EPISODES, 200)
+    again = evaluate_params(final, run.params, run.env_params, jax.random.PRNGKey(10_000 + SMALL["seed"]),
+                            SMALL["eval_episodes"])
     assert again["success_rate"] == result.summary["success_rate"]
+    assert again["episodes"] == result.summary["episodes"] == SMALL["eval_episodes"]
 
 
 def test_snapshots_load_in_order(trained):

@@ -1,0 +1,88 @@
+"""The observation ablation the paper implies: obs modes none / cv / imm /
+oracle, several seeds each, at gate speed x1 and x3.
+
+    python benchmarks/ablation.py [--modes none cv imm oracle] [--seeds 0 1 2 3 4] [--gate-mults 1 3]
+
+Each cell trains `train.py --num-envs 1024` (300k steps, preset fast) with that
+observation mode, trained and evaluated at that gate speed, and reports the
+success rate on 1,024 fresh episodes (mean +- std over seeds) and steps-to-90 %:
+the env steps at the first epoch-end whose 64-episode evaluation reached 90 %
+success (None if it never did). Saves benchmarks/results/ablation.json and
+prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._common import machine, save_json  # noqa: E402
+
+
+def run_cell(mode: str, seed: int, gate_mult: float, work: Path, cache: str) -> dict:
+    from dronegates_jax.cli import prepare_jax_env
+
+    prepare_jax_env()
+    from dronegates_jax.training import TrainConfig, train
+
+    out = work / f"{mode}-g{gate_mult}-s{seed}"
+    config = TrainConfig(seed=seed, obs_mode=mode, overrides={"env": {"gate_speed_mult": float(gate_mult)}})
+    s = train(config, out, compile_cache=cache).summary
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    reach = [int(r["env_steps"]) for r in rows if float(r["success_rate"]) >= 0.9]
+    return {"obs_mode": mode, "seed": seed, "gate_speed_mult": gate_mult, "success_rate": s["success_rate"],
+            "steps_to_90": reach[0] if reach else None, "pred_error_m": s["pred_error_m"],
+            "reward_per_action": s["reward_per_action"], "env_steps": s["env_steps"]}
+
+
+def table(cells: list[dict], modes, mults) -> str:
+    lines = ["| obs mode | " + " | ".join(f"success, gates x{m:g}" for m in mults) + " | "
+             + " | ".join(f"steps to 90 %, x{m:g}" for m in mults) + " |",
+             "|---|" + "---|" * (2 * len(mults))]
+    for mode in modes:
+        succ, reach = [], []
+        for m in mults:
+            rs = [c for c in cells if c["obs_mode"] == mode and c["gate_speed_mult"] == m]
+            rates = [100 * c["success_rate"] for c in rs]
+            succ.append(f"{statistics.mean(rates):.1f} ± {statistics.pstdev(rates):.1f} %")
+            hit = [c["steps_to_90"] for c in rs if c["steps_to_90"] is not None]
+            reach.append(f"{statistics.median(hit) / 1e3:.0f}k ({len(hit)}/{len(rs)} seeds)" if hit
+                         else f"never (0/{len(rs)})")
+        lines.append(f"| {mode} | " + " | ".join(succ) + " | " + " | ".join(reach) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--modes", nargs="+", default=["none", "cv", "imm", "oracle"])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0])
+    ap.add_argument("--cache", default=None, help="compilation cache (default: the trainer's)")
+    args = ap.parse_args(argv)
+    work = Path(tempfile.mkdtemp(prefix="ablation-"))
+    cells = []
+    for m in args.gate_mults:
+        for mode in args.modes:
+            for seed in args.seeds:
+                c = run_cell(mode, seed, m, work, args.cache)
+                cells.append(c)
+                print(json.dumps(c), flush=True)
+    md = table(cells, args.modes, args.gate_mults)
+    print(md)
+    path = save_json("ablation", {"benchmark": "ablation", "command": "python benchmarks/ablation.py "
+                                  + " ".join(argv or sys.argv[1:]), "machine": machine(), "cells": cells,
+                                  "table_markdown": md})
+    print(f"saved {path}")
+
+
+if __name__ == "__main__":
+    main()

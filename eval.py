@@ -1,0 +1,178 @@
+#!/usr/bin/env python
+"""Evaluate trained runs on fresh episodes; regenerate the speed heatmap and the figures.
+
+    python eval.py                          # newest run under runs/, nominal speeds -> <run>/eval.json
+    python eval.py --run runs/a runs/b      # several seeds: mean +- std across runs
+    python eval.py --sweep speed            # Figure 9: sweep_speed.csv / .json / .png
+    python eval.py --figures                # Figures 4-8 and an animation into <run>/figures/
+
+Spreads: over 8 equal batches of the episodes for one run, across runs for several.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from dronegates_jax.cli import fail, prepare_jax_env, progress_printer
+
+SWEEPS = ("speed",)
+DEFAULT_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+
+
+def parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", nargs="+", default=None, help="run folder(s) (default: the newest under runs/)")
+    ap.add_argument("--runs-dir", default="runs", help="where to look for the newest run (default runs/)")
+    ap.add_argument("--out", default=None, help="output folder (default: the (first) run folder)")
+    ap.add_argument("--episodes", type=int, default=1024, help="fresh episodes per evaluation / sweep cell")
+    ap.add_argument("--sweep", default=None, help="'speed': drone x gate speed multipliers (Figure 9)")
+    ap.add_argument("--drone-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_MULTS}")
+    ap.add_argument("--gate-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_MULTS}")
+    ap.add_argument("--figures", action="store_true", help="write Figures 4-8 and an animation")
+    ap.add_argument("--seed", type=int, default=0, help="evaluation key")
+    return ap.parse_args(argv)
+
+
+def newest_run(runs_dir: Path) -> Path:
+    if not runs_dir.is_dir():
+        fail(f"no runs yet: {runs_dir}/ does not exist; train one with python train.py, or pass --run DIR")
+    runs = [p for p in runs_dir.iterdir() if (p / "config.json").is_file()]
+    if not runs:
+        fail(f"no runs yet in {runs_dir}/; train one with python train.py, or pass --run DIR")
+    return max(runs, key=lambda p: (p / "config.json").stat().st_mtime)
+
+
+def check_mults(name: str, values):
+    if values is None:
+        return list(DEFAULT_MULTS)
+    if len(values) == 0:
+        fail(f"--{name} needs at least one multiplier")
+    bad = [v for v in values if not v > 0]
+    if bad:
+        fail(f"--{name} multipliers must be > 0, got {bad}")
+    return values
+
+
+def writable(out: Path) -> Path:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        fail(f"--out {out} is not writable ({err.strerror}); choose another folder")
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    if args.sweep is not None and args.sweep not in SWEEPS:
+        fail(f"--sweep {args.sweep!r} is unknown; use one of {', '.join(SWEEPS)}")
+    if args.episodes < 1:
+        fail(f"--episodes must be a positive integer, got {args.episodes}")
+    drone_mults = check_mults("drone-mults", args.drone_mults)
+    gate_mults = check_mults("gate-mults", args.gate_mults)
+    run_dirs = [Path(r) for r in args.run] if args.run else [newest_run(Path(args.runs_dir))]
+    out = writable(Path(args.out) if args.out else run_dirs[0])
+    prepare_jax_env()
+
+    import jax
+
+    from dronegates_jax.training import RunError, load_run
+
+    runs = []
+    for d in run_dirs:
+        try:
+            runs.append(load_run(d))
+        except RunError as err:
+            fail(str(err))
+    from dronegates_jax import evaluation, plots
+    from dronegates_jax.io import write_json
+
+    key = jax.random.PRNGKey(args.seed)
+    t0 = time.perf_counter()
+    if args.sweep == "speed":
+        bar = progress_printer("sweep")
+        per_run = []
+        for i, run in enumerate(runs):
+            def tick(done, total, i=i):
+                bar(_Tick(i * total + done, len(runs) * total, {}))
+            per_run.append(evaluation.sweep_speed(run.policy, nominal(run), key, drone_mults, gate_mults,
+                                                  args.episodes, progress=tick))
+        bar.close()
+        rows = combine_sweeps(per_run)
+        csv_path, json_path = write_sweep(out, rows, runs, args)
+        png = plots.sweep_heatmap(rows, drone_mults, gate_mults, out / "sweep_speed.png")
+        best = max(rows, key=lambda r: r["success_rate"])
+        nominal_row = next((r for r in rows if r["drone_speed_mult"] == 1.0 and r["gate_speed_mult"] == 1.0), None)
+        msg = f"sweep: {len(rows)} cells x {args.episodes} episodes x {len(runs)} run(s) in {time.perf_counter() - t0:.1f} s"
+        if nominal_row:
+            msg += f"; nominal success {100 * nominal_row['success_rate']:.1f} %"
+        print(msg + f"; best {100 * best['success_rate']:.1f} % at drone x{best['drone_speed_mult']:g}, "
+              f"gate x{best['gate_speed_mult']:g}")
+        print(f"wrote {csv_path}, {json_path}, {png}")
+    elif args.figures:
+        from dronegates_jax import figures
+
+        paths = figures.write_all(runs[0], out / "figures", key)
+        print(f"wrote {len(paths)} figures to {out / 'figures'}/")
+    else:
+        results = [evaluation.evaluate(run.policy, nominal(run), key, args.episodes) for run in runs]
+        result = results[0] if len(runs) == 1 else evaluation.across_runs(results)
+        payload = {"runs": [str(r.path) for r in runs], "episodes_per_run": args.episodes,
+                   "spread": "over 8 episode batches" if len(runs) == 1 else "across runs",
+                   "speeds": {"drone_speed_mult": 1.0, "gate_speed_mult": 1.0}, **result}
+        if len(runs) > 1:
+            payload["per_run"] = results
+        path = write_json(out / "eval.json", payload)
+        print(f"success {100 * result['success_rate']:.1f} +- {100 * result['success_rate_std']:.1f} %, "
+              f"reward/action {result['reward_per_action']:.2f} +- {result['reward_per_action_std']:.2f}, "
+              f"mean length {result['mean_episode_length']:.1f} steps over {result['episodes']} episodes "
+              f"({time.perf_counter() - t0:.1f} s)")
+        print(f"wrote {path}")
+    return 0
+
+
+class _Tick:
+    def __init__(self, done, total, metrics):
+        self.env_steps, self.total_steps, self.metrics = done, total, metrics
+
+
+def nominal(run):
+    return run.env_params.replace(drone_speed_mult=1.0, gate_speed_mult=1.0)
+
+
+def combine_sweeps(per_run):
+    if len(per_run) == 1:
+        return per_run[0]
+    from dronegates_jax.evaluation import across_runs
+
+    rows = []
+    for cells in zip(*per_run):
+        row = {"drone_speed_mult": cells[0]["drone_speed_mult"], "gate_speed_mult": cells[0]["gate_speed_mult"]}
+        row.update(across_runs(list(cells)))
+        rows.append(row)
+    return rows
+
+
+def write_sweep(out: Path, rows, runs, args):
+    from dronegates_jax.io import atomic_write_text, write_json
+
+    for r in rows:
+        r["success_std"] = r["success_rate_std"]  # the column name others rely on
+    first = ["drone_speed_mult", "gate_speed_mult", "success_rate", "success_std"]
+    cols = first + [k for k in rows[0] if k not in first]
+    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
+                                for r in rows]
+    csv_path = atomic_write_text(out / "sweep_speed.csv", "\n".join(lines) + "\n")
+    json_path = write_json(out / "sweep_speed.json", {
+        "runs": [str(r.path) for r in runs], "episodes_per_cell": args.episodes,
+        "spread": "over 8 episode batches" if len(runs) == 1 else "across runs", "cells": rows})
+    return csv_path, json_path
+
+
+if __name__ == "__main__":
+    sys.exit(main())
