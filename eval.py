@@ -33,6 +33,10 @@ def parse(argv):
     ap.add_argument("--gate-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_MULTS}")
     ap.add_argument("--figures", action="store_true", help="write Figures 4-8 and an animation")
     ap.add_argument("--seed", type=int, default=0, help="evaluation key")
+    ap.add_argument("--cache", default=None, help="persistent compilation cache folder, or 'off' "
+                    "(default $DRONEGATES_JAX_CACHE or ~/.cache/dronegates_jax/xla)")
+    ap.add_argument("--devices", type=int, default=1,
+                    help="local devices to shard the sweep over (CPU: exposes that many host devices)")
     return ap.parse_args(argv)
 
 
@@ -73,15 +77,23 @@ def main(argv=None) -> int:
         fail(f"--sweep {args.sweep!r} is unknown; use one of {', '.join(SWEEPS)}")
     if args.episodes < 1:
         fail(f"--episodes must be a positive integer, got {args.episodes}")
+    if args.devices < 1:
+        fail(f"--devices must be a positive integer, got {args.devices}")
     drone_mults = check_mults("drone-mults", args.drone_mults)
     gate_mults = check_mults("gate-mults", args.gate_mults)
     run_dirs = [Path(r) for r in args.run] if args.run else [newest_run(Path(args.runs_dir))]
     out = writable(Path(args.out) if args.out else run_dirs[0])
-    prepare_jax_env()
+    prepare_jax_env(devices=args.devices)
 
     import jax
 
-    from dronegates_jax.training import RunError, load_run
+    if args.devices > jax.local_device_count():
+        fail(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} available")
+    devices = jax.local_devices()[:args.devices]
+
+    from dronegates_jax.training import RunError, enable_compile_cache, load_run
+
+    enable_compile_cache(args.cache)
 
     runs = []
     for d in run_dirs:
@@ -101,7 +113,7 @@ def main(argv=None) -> int:
             def tick(done, total, i=i):
                 bar(_Tick(i * total + done, len(runs) * total, {}))
             per_run.append(evaluation.sweep_speed(run.policy, nominal(run), key, drone_mults, gate_mults,
-                                                  args.episodes, progress=tick))
+                                                  args.episodes, progress=tick, devices=devices))
         bar.close()
         rows = combine_sweeps(per_run)
         csv_path, json_path = write_sweep(out, rows, runs, args)

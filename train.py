@@ -26,14 +26,20 @@ OBS_MODES = ("imm", "cv", "none", "oracle")
 def parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--num-envs", type=int, default=1024, help="parallel environments (default 1024)")
-    ap.add_argument("--timesteps", type=int, default=300_000, help="environment steps (default 300000)")
+    ap.add_argument("--timesteps", type=int, default=None, help="environment steps (default 300000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--obs-mode", default="imm", help="imm (default), cv, none or oracle")
     ap.add_argument("--preset", default="fast", help="fast (default) or paper (Table 2 mapped onto Brax)")
     ap.add_argument("--out", default=None, help="run folder (default runs/<timestamp>)")
     ap.add_argument("--devices", type=int, default=1, help="local devices to train on (default 1)")
+    ap.add_argument("--drone-speed-mult", type=float, default=1.0, help="train at this drone speed (x v_max)")
+    ap.add_argument("--gate-speed-mult", type=float, default=1.0, help="train at this gate speed (x 0.03 m/s)")
     ap.add_argument("--episodes", type=int, default=1024, help="fresh episodes for the final evaluation")
     ap.add_argument("--epochs", type=int, default=10, help="checkpoints / progress updates (default 10)")
+    ap.add_argument("--resume", default=None, metavar="DIR",
+                    help="continue the run in DIR (its own settings) for --timesteps more steps, "
+                         "or the rest of its plan if --timesteps is not given")
+    ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars to <run>/tensorboard/")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder, or 'off' "
                     "(default $DRONEGATES_JAX_CACHE or ~/.cache/dronegates_jax/xla)")
     return ap.parse_args(argv)
@@ -46,11 +52,22 @@ def main(argv=None) -> int:
     if args.obs_mode not in OBS_MODES:
         fail(f"--obs-mode {args.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
     for name in ("num_envs", "timesteps", "devices", "episodes", "epochs"):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-    if out.exists() and any(out.iterdir()):
-        fail(f"--out {out} already holds files; choose a new folder")
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            fail(f"--{name.replace('_', '-')} must be a positive integer, got {value}")
+    for name in ("drone_speed_mult", "gate_speed_mult"):
+        if not getattr(args, name) > 0:
+            fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.resume:
+        out = Path(args.resume)
+        if args.out and Path(args.out) != out:
+            fail("--resume continues the run in its own folder; drop --out")
+        if not (out / "config.json").is_file():
+            fail(f"--resume {out}: not a run folder (no config.json)")
+    else:
+        out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+        if out.exists() and any(out.iterdir()):
+            fail(f"--out {out} already holds files; choose a new folder, or --resume it")
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
@@ -60,20 +77,41 @@ def main(argv=None) -> int:
         fail(f"--out {out} is not writable ({err.strerror}); choose another folder")
     prepare_jax_env(devices=args.devices)
 
-    from dronegates_jax.training import ConfigError, TrainConfig, train
+    import dataclasses
 
-    config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps, seed=args.seed,
-                         obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
-                         num_epochs=args.epochs, eval_episodes=args.episodes)
+    from dronegates_jax.training import ConfigError, RunError, TrainConfig, resume_point, train
+
+    resume = None
+    if args.resume:
+        try:
+            config, resume = resume_point(out)
+        except RunError as err:
+            fail(str(err))
+        remaining = max(int(resume.config.get("planned_env_steps", 0)) - resume.env_steps, 0)
+        more = args.timesteps or remaining
+        if more < 1:
+            fail(f"--resume {out}: the run already finished its {resume.env_steps:,} steps; "
+                 "pass --timesteps N to train N more")
+        # a fresh seed per continuation, so the new steps do not replay the first ones
+        config = dataclasses.replace(config, timesteps=more, seed=config.seed + 1000 * (1 + len(
+            resume.config.get("continuations", []))), tensorboard=args.tensorboard or config.tensorboard)
+        print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
+    else:
+        speeds = {k: v for k, v in (("drone_speed_mult", args.drone_speed_mult),
+                                    ("gate_speed_mult", args.gate_speed_mult)) if v != 1.0}
+        config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or 300_000, seed=args.seed,
+                             obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
+                             num_epochs=args.epochs, eval_episodes=args.episodes, tensorboard=args.tensorboard,
+                             overrides={"env": speeds} if speeds else {})
     try:
         config.resolved()
     except ConfigError as err:
         fail(str(err))
-    print(f"training {args.timesteps:,} steps, {args.num_envs} envs, preset {args.preset}, "
-          f"obs {args.obs_mode}, seed {args.seed} -> {out}", flush=True)
+    print(f"training {config.timesteps:,} steps, {config.num_envs} envs, preset {config.preset}, "
+          f"obs {config.obs_mode}, seed {config.seed} -> {out}", flush=True)
     bar = progress_printer("train")
     try:
-        summary = train(config, out, progress=bar, compile_cache=args.cache).summary
+        summary = train(config, out, progress=bar, compile_cache=args.cache, resume=resume).summary
     except ConfigError as err:
         fail(str(err))
     except KeyboardInterrupt:

@@ -29,8 +29,10 @@ def save_json(name: str, payload: dict) -> Path:
     RESULTS.mkdir(parents=True, exist_ok=True)
     path = RESULTS / f"{name}.json"
     fd, tmp = tempfile.mkstemp(dir=RESULTS, suffix=".tmp")
+    from dronegates_jax.io import _finite
+
     with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
+        json.dump(_finite(payload), f, indent=2, allow_nan=False)
         f.write("\n")
     os.replace(tmp, path)
     return path

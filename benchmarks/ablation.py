@@ -17,6 +17,7 @@ import argparse
 import csv
 import json
 import statistics
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -27,21 +28,24 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._common import machine, save_json  # noqa: E402
 
 
-def run_cell(mode: str, seed: int, gate_mult: float, work: Path, cache: str) -> dict:
-    from dronegates_jax.cli import prepare_jax_env
-
-    prepare_jax_env()
-    from dronegates_jax.training import TrainConfig, train
-
+def run_cell(mode: str, seed: int, gate_mult: float, work: Path, cache: str | None) -> dict:
+    # One process per cell: a process that trains many times keeps every
+    # compiled program and eventually runs out of memory for code.
     out = work / f"{mode}-g{gate_mult}-s{seed}"
-    config = TrainConfig(seed=seed, obs_mode=mode, overrides={"env": {"gate_speed_mult": float(gate_mult)}})
-    s = train(config, out, compile_cache=cache).summary
+    cmd = [sys.executable, str(ROOT / "train.py"), "--obs-mode", mode, "--seed", str(seed),
+           "--gate-speed-mult", str(gate_mult), "--out", str(out)]
+    if cache:
+        cmd += ["--cache", cache]
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if res.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
+    s = json.loads((out / "summary.json").read_text())
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     reach = [int(r["env_steps"]) for r in rows if float(r["success_rate"]) >= 0.9]
     return {"obs_mode": mode, "seed": seed, "gate_speed_mult": gate_mult, "success_rate": s["success_rate"],
-            "steps_to_90": reach[0] if reach else None, "pred_error_m": s["pred_error_m"],
-            "reward_per_action": s["reward_per_action"], "env_steps": s["env_steps"]}
+            "steps_to_90": reach[0] if reach else None, "reward_per_action": s["reward_per_action"],
+            "mean_episode_length": s["mean_episode_length"], "env_steps": s["env_steps"]}
 
 
 def table(cells: list[dict], modes, mults) -> str:

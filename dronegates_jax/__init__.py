@@ -5,24 +5,38 @@ predictor, and a Brax PPO trainer (Marino & Guglieri, Aerospace 2024).
     params = dg.EnvParams()
     obs, state = dg.reset(jax.random.PRNGKey(0), params)
     obs, state, reward, done, info = dg.step(key, state, action, params)
+
+Attributes load on first use, so ``import dronegates_jax.cli`` (what the
+command lines import first) does not import JAX: they can still set XLA_FLAGS.
 """
 
-from dronegates_jax import imm
-from dronegates_jax.env import OBS_SIZE, OUTCOMES, EnvState, reset, step
-from dronegates_jax.params import OBS_MODES, PATTERNS, EnvParams
+import importlib
 
 ACTION_SIZE = 3
 
-__all__ = ["EnvParams", "EnvState", "reset", "step", "imm", "OBS_MODES", "OBS_SIZE", "OUTCOMES",
-           "PATTERNS", "ACTION_SIZE", "load_run", "evaluate"]
+_ATTRS = {
+    "EnvParams": "dronegates_jax.params", "OBS_MODES": "dronegates_jax.params", "PATTERNS": "dronegates_jax.params",
+    "EnvState": "dronegates_jax.env", "reset": "dronegates_jax.env", "step": "dronegates_jax.env",
+    "OBS_SIZE": "dronegates_jax.env", "OUTCOMES": "dronegates_jax.env",
+    "load_run": "dronegates_jax.training", "evaluate": "dronegates_jax.evaluation",
+}
+_SUBMODULES = ("imm", "env", "gates", "geometry", "params", "trajectory", "evaluation", "training", "brax_env",
+               "gym_env", "plots", "figures", "scripted", "io", "cli")
+
+__all__ = sorted(_ATTRS) + ["ACTION_SIZE", "imm"]
 
 
 def __getattr__(name):
-    # Training and evaluation pull in Brax; import them only when asked for.
-    if name == "load_run":
-        from dronegates_jax.training import load_run
-        return load_run
-    if name == "evaluate":
-        from dronegates_jax.evaluation import evaluate
-        return evaluate
+    if name in _ATTRS:
+        value = getattr(importlib.import_module(_ATTRS[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        module = importlib.import_module(f"dronegates_jax.{name}")
+        globals()[name] = module
+        return module
     raise AttributeError(f"module 'dronegates_jax' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -19,12 +19,20 @@ def fail(message: str, code: int = 2):
 
 def prepare_jax_env(devices: int = 1) -> None:
     """Before JAX is imported: quiet XLA's C++ logging (cache loads warn about
-    CPU feature flags on every hit), and on a CPU-only host expose ``devices``
-    host devices so multi-device training can run there too."""
-    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+    CPU feature flags on every hit; DRONEGATES_JAX_XLA_LOGS=1 keeps them), and
+    on a CPU-only host expose ``devices`` host devices (at most one per core)
+    so multi-device training can run there too."""
+    if not os.environ.get("DRONEGATES_JAX_XLA_LOGS"):
+        # forced, not setdefault: some libraries set it to 1 on import, and
+        # level 1 still prints a warning for every compilation-cache hit
+        os.environ["TF_CPP_MIN_LOG_LEVEL"] = "3"
     if devices > 1 and "jax" not in sys.modules:
         flags = os.environ.get("XLA_FLAGS", "")
         if "xla_force_host_platform_device_count" not in flags and not _has_accelerator():
+            cores = os.cpu_count() or 1
+            if devices > cores:
+                fail(f"--devices {devices} asks for more devices than this CPU-only host can give "
+                     f"({cores} cores); use at most {cores}, or run on a machine with accelerators")
             os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
     warnings.filterwarnings("ignore", category=DeprecationWarning)
 

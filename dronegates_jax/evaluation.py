@@ -169,28 +169,44 @@ def make_sweep_fn(policy: Policy, num_episodes: int, horizon: int):
     return jax.jit(jax.vmap(one))
 
 
+def _cell_sharding(devices):
+    """Puts arrays with a leading cell axis across ``devices`` (no-op for one)."""
+    if len(devices) == 1:
+        return lambda tree: tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("cells",)), PartitionSpec("cells"))
+    return lambda tree: jax.device_put(tree, sharding)
+
+
 def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, gate_mults,
                 num_episodes: int = 1024, batches: int = 8, chunk: int | None = None,
-                progress: Callable[[int, int], None] | None = None) -> list[dict[str, float]]:
+                progress: Callable[[int, int], None] | None = None, devices=None) -> list[dict[str, float]]:
     """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
 
     The grid is vmapped over EnvParams, ``chunk`` cells per call (default: one
-    row of drone multipliers), every call the same shape, so the whole grid
-    compiles once. Returns one row per cell with drone_speed_mult,
-    gate_speed_mult and the metrics of ``summarize_batches``."""
+    row of drone multipliers, rounded up to a multiple of the devices), every
+    call the same shape, so the whole grid compiles once. With several local
+    devices (``devices``, default all) each chunk's cells are sharded across
+    them (jax.sharding; the vmapped program is partitioned along cells).
+    Returns one row per cell with drone_speed_mult, gate_speed_mult and the
+    metrics of ``summarize_batches``."""
     params.validate()
     grid = speed_grid(params, drone_mults, gate_mults)
     cells = len(drone_mults) * len(gate_mults)
+    devices = jax.local_devices() if devices is None else devices
     chunk = chunk or len(drone_mults)
+    chunk = -(-chunk // len(devices)) * len(devices)  # whole cells per device
     horizon = int(params.max_steps)
     fn = make_sweep_fn(policy, num_episodes, horizon)
     keys = jax.random.split(key, cells)
+    place = _cell_sharding(devices)
     rows = []
     padded = -(-cells // chunk) * chunk
     idx = np.minimum(np.arange(padded), cells - 1)  # pad the last chunk by repeating a cell
     for start in range(0, padded, chunk):
         sel = idx[start:start + chunk]
-        res = fn(jax.tree.map(lambda a: a[sel], grid), keys[sel])
+        res = fn(place(jax.tree.map(lambda a: a[sel], grid)), place(keys[sel]))
         res = {k: np.asarray(v) for k, v in res.items()}
         for j, cell in enumerate(sel):
             if start + j >= cells:

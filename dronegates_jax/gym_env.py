@@ -24,6 +24,7 @@ from dronegates_jax import env as core
 from dronegates_jax.params import EnvParams
 
 ENV_ID = "DroneGates-v0"
+OBS_BOUND = 1e3
 _reset = jax.jit(core.reset)
 _step = jax.jit(core.step)
 
@@ -31,7 +32,7 @@ _step = jax.jit(core.step)
 class DroneGatesGymEnv(gym.Env):
     """The moving-gate course as a ``gymnasium.Env``.
 
-    Observation: Box(-inf, inf, (18,), float32), scaled to O(1) (see
+    Observation: Box(-1e3, 1e3, (18,), float32), scaled to O(1) (see
     ``dronegates_jax.env.observation``). Action: Box(-1, 1, (3,), float32),
     velocity as a fraction of v_max per axis. ``info`` holds the core env's
     info (success, crashed, gates_passed, the reward terms, pred_error, ...)
@@ -47,7 +48,9 @@ class DroneGatesGymEnv(gym.Env):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode={render_mode!r} is not supported; use 'rgb_array' or None")
         self.render_mode = render_mode
-        self.observation_space = spaces.Box(-np.inf, np.inf, (core.OBS_SIZE,), np.float32)
+        # Values are O(1) (velocities scale with the speed multipliers); the
+        # bound only needs to be finite and never reached.
+        self.observation_space = spaces.Box(-OBS_BOUND, OBS_BOUND, (core.OBS_SIZE,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (3,), np.float32)
         self._state = None
         self._key = None

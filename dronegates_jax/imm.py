@@ -171,14 +171,19 @@ def _condition_on(m: jax.Array, P: jax.Array, R: jax.Array, z: jax.Array):
     and the log-likelihood log N(z; Hm, HPH' + R).
 
     The gain K = P H' S^-1 comes from a Cholesky solve (S is 2x2, factored in
-    closed form); the covariance is P - K S K' = P - K (H P), symmetrised."""
+    closed form). The covariance uses the Joseph form (I - KH) P (I - KH)' +
+    K R K', a sum of positive semi-definite terms, written with slices
+    (H picks the position block): the shorter P - K H P went negative in
+    float32 under a near-exact sensor (benchmarks/soak.py found it)."""
     S = _symmetrize(P[:DIM_Z, :DIM_Z] + R)
     L = _cholesky2(S)
     HP = P[:DIM_Z, :]  # (2, 6)
     K = _cho_solve2(L, HP).T  # (6, 2)
     resid = z - m[:DIM_Z]
     m_post = m + jnp.sum(K * resid, axis=-1)
-    P_post = P - jnp.sum(K[:, :, None] * HP[None, :, :], axis=1)
+    outer = lambda A, B: jnp.sum(A[:, :, None] * B[None, :, :], axis=1)  # noqa: E731  (6,2)x(2,6)
+    A = P - outer(K, HP)  # (I - KH) P
+    P_post = A - outer(A[:, :DIM_Z], K.T) + outer(K, outer(R, K.T))  # A (I - KH)' + K R K'
     return m_post, _symmetrize(P_post), _log_likelihood(resid, L)
 
 

@@ -92,6 +92,7 @@ class TrainConfig:
     eval_episodes: int = 1024
     snapshots: int = 4
     overrides: dict = dataclasses.field(default_factory=dict)  # preset fields to replace (env: merged)
+    tensorboard: bool = False  # also write TensorBoard scalars to <run>/tensorboard/
 
     def resolved(self) -> dict[str, Any]:
         """The preset's settings with the batch geometry worked out for num_envs,
@@ -116,6 +117,11 @@ class TrainConfig:
             raise ConfigError(f"unknown preset settings {sorted(unknown)}; known: {sorted(p)}")
         for k, v in self.overrides.items():
             p[k] = {**p.get("env", {}), **v} if k == "env" else v
+        if self.overrides.get("env"):
+            try:
+                EnvParams(**p["env"]).validate()
+            except (TypeError, ValueError) as err:
+                raise ConfigError(str(err)) from None
         n = self.num_envs
         if "rollout_transitions" in p:  # paper: n_steps-based geometry
             unroll = max(1, p.pop("rollout_transitions") // n)
@@ -440,8 +446,14 @@ class TrainResult:
 
 
 def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], None] | None = None,
-          compile_cache: str | Path | None = None) -> TrainResult:
+          compile_cache: str | Path | None = None, resume: "Resume | None" = None) -> TrainResult:
     """Trains a policy with Brax PPO and writes the run folder ``out``.
+
+    With ``resume`` (see ``resume_point``) it continues that run in its own
+    folder: parameters and observation normaliser restored, env steps counted
+    on from the checkpoint, metrics appended, the continuation recorded in
+    config.json and summary.json. Brax's trainer does not expose its optimiser
+    state, so Adam's moments restart at the continuation.
 
     On KeyboardInterrupt the last epoch's checkpoint stays loadable,
     summary.json records the interruption, and the KeyboardInterrupt is
@@ -459,16 +471,28 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     timer = CompileTimer()
     env_params = _env_params(config, spec)
     env = DroneGatesEnv(env_params)
-    num_evals, total = plan_epochs(config, spec)
+    num_evals, planned = plan_epochs(config, spec)
+    start = resume.env_steps if resume else 0
+    total = start + planned
+    continuations = list(resume.config.get("continuations", [])) if resume else []
+    if resume:
+        continuations.append({"from_env_steps": start, "added_env_steps": planned,
+                              "seed": config.seed, "optimizer_state": "reinitialised (Brax does not expose it)"})
     write_json(out / CONFIG_FILE, {
         "train": dataclasses.asdict(config), "spec": {k: (list(v) if isinstance(v, tuple) else v)
                                                      for k, v in spec.items()},
         "env_params": env_params_to_json(env_params), "planned_env_steps": total,
-        "versions": _versions(), "compile_cache": str(cache) if cache else None,
+        "continuations": continuations, "versions": _versions(),
+        "compile_cache": str(cache) if cache else None,
     })
+    writer = None
+    if config.tensorboard:
+        from tensorboardX import SummaryWriter
 
-    rows: list[dict[str, float]] = []
-    state = {"snap_steps": _snapshot_steps(total, config.snapshots), "checkpoint_step": None}
+        writer = SummaryWriter(str(out / "tensorboard"))
+
+    rows: list[dict[str, float]] = list(resume.rows) if resume else []
+    state = {"snap_steps": [start + s for s in _snapshot_steps(planned, config.snapshots)], "checkpoint_step": None}
     horizon = int(env_params.max_steps)
     # Progress comes from fresh evaluation episodes at every epoch boundary
     # (not from Brax's per-step training-metrics callback: a host callback
@@ -477,9 +501,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     probe_key = jax.random.PRNGKey(20_000 + config.seed)
 
     def on_params(step, make_policy, params):
-        step = int(step)
-        if step == 0:
+        if int(step) == 0:
             return
+        step = start + int(step)
         data = params_to_bytes(params)
         atomic_write_bytes(out / POLICY_FILE, data)
         state["checkpoint_step"] = step
@@ -495,6 +519,10 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
                "steps_per_s": round(step / wall, 1)}
         rows.append(row)
         _write_metrics(out / METRICS_FILE, rows)
+        if writer is not None:
+            for name in ("episode_reward", "episode_length", "success_rate", "gates_passed", "steps_per_s"):
+                writer.add_scalar(f"eval/{name}", row[name], step)
+            writer.flush()
         if progress is not None:
             progress(Progress(step, total, wall, row))
 
@@ -510,15 +538,18 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
             unroll_length=spec["unroll_length"], batch_size=spec["batch_size"],
             num_minibatches=spec["num_minibatches"], num_updates_per_batch=spec["num_updates_per_batch"],
             normalize_observations=spec["normalize_observations"], network_factory=network_factory(spec),
-            num_evals=num_evals, run_evals=False, policy_params_fn=on_params)
+            num_evals=num_evals, run_evals=False, policy_params_fn=on_params,
+            restore_params=resume.params if resume else None)
         atomic_write_bytes(out / POLICY_FILE, params_to_bytes(params))
     except KeyboardInterrupt:
         interrupted = True
     train_seconds = time.perf_counter() - t_start
     _write_metrics(out / METRICS_FILE, rows)
-    summary: dict[str, Any] = {"interrupted": interrupted, "env_steps": state["checkpoint_step"] or 0,
+    if writer is not None:
+        writer.close()
+    summary: dict[str, Any] = {"interrupted": interrupted, "env_steps": state["checkpoint_step"] or start,
                                "planned_env_steps": total, "train_seconds": round(train_seconds, 2),
-                               "compile_seconds": round(timer.seconds, 2)}
+                               "compile_seconds": round(timer.seconds, 2), "continuations": continuations}
     if rows:
         from dronegates_jax import plots
 
@@ -534,12 +565,43 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     summary.update(evaluate_params(probe, params, env_params, jax.random.PRNGKey(10_000 + config.seed),
                                    config.eval_episodes))
     summary["eval_seconds"] = round(time.perf_counter() - t_eval, 2)
-    summary["steps_per_s"] = round(total / max(train_seconds, 1e-9))
+    summary["steps_per_s"] = round(planned / max(train_seconds, 1e-9))
     summary["compile_seconds"] = round(timer.seconds, 2)
     summary["peak_rss_mb"] = _peak_rss_mb()
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
     write_json(out / SUMMARY_FILE, summary)
     return TrainResult(summary=summary, params=params, spec=spec, env_params=env_params)
+
+
+@dataclasses.dataclass(frozen=True)
+class Resume:
+    """Where a run stopped: its config, parameters, env steps and metrics rows."""
+
+    config: dict[str, Any]
+    params: Any
+    env_steps: int
+    rows: list[dict[str, float]]
+
+
+def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
+    """The TrainConfig and checkpoint to continue the run in ``path`` (raises RunError)."""
+    run = load_run(path)
+    try:
+        config = TrainConfig(**run.config["train"])
+    except (KeyError, TypeError) as err:
+        raise RunError(f"{Path(path) / CONFIG_FILE} has no usable training settings ({err}); it cannot be resumed")
+    rows = []
+    metrics = Path(path) / METRICS_FILE
+    if metrics.is_file():
+        import csv
+
+        with open(metrics) as f:
+            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    steps = int((run.summary or {}).get("env_steps") or (rows[-1]["env_steps"] if rows else 0))
+    if steps <= 0:
+        raise RunError(f"{path} has no completed epoch to resume from; start a new run")
+    rows = [r for r in rows if r["env_steps"] <= steps]
+    return config, Resume(config=run.config, params=run.params, env_steps=steps, rows=rows)
 
 
 def _snapshot_steps(total: int, n: int) -> list[int]:

@@ -2,6 +2,7 @@
 load_run exactly, an interruption leaves a loadable checkpoint, and train.py
 rejects bad flags with one line and exit status 2."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -145,3 +146,57 @@ def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
     lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
     assert "Traceback" not in res.stderr
+
+
+def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_path):
+    out, _ = trained
+    again = tmp_path / "again"
+    train(TrainConfig(**SMALL), again, compile_cache="off")
+    assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
+
+    def metrics(folder):  # all but wall-clock columns
+        rows = (folder / "metrics.csv").read_text().splitlines()
+        keep = [i for i, c in enumerate(rows[0].split(",")) if c not in ("wall_seconds", "steps_per_s")]
+        return [[r.split(",")[i] for i in keep] for r in rows]
+
+    assert metrics(again) == metrics(out)
+    a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
+    assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
+
+
+def test_resume_continues_the_run(trained, tmp_path):
+    import shutil
+
+    from dronegates_jax.training import resume_point
+
+    out, result = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    config, point = resume_point(copy)
+    assert point.env_steps == result.summary["env_steps"] and config.num_envs == SMALL["num_envs"]
+    before = (copy / "policy.msgpack").read_bytes()
+    res = train(dataclasses.replace(config, timesteps=20_000, seed=config.seed + 1000), copy,
+                compile_cache="off", resume=point)
+    s = res.summary
+    assert s["env_steps"] > point.env_steps and len(s["continuations"]) == 1
+    assert s["continuations"][0]["from_env_steps"] == point.env_steps
+    rows = (copy / "metrics.csv").read_text().strip().splitlines()[1:]
+    steps = [int(r.split(",")[0]) for r in rows]
+    assert steps == sorted(steps) and steps[-1] == s["env_steps"]
+    assert len(steps) > len((out / "metrics.csv").read_text().strip().splitlines()[1:])
+    assert (copy / "policy.msgpack").read_bytes() != before  # it trained on
+    assert json.loads((copy / "config.json").read_text())["continuations"][0]["from_env_steps"] == point.env_steps
+    # It started from the checkpoint, not from scratch: its first new evaluation is far above untrained.
+    first_new = [r for r in rows if int(r.split(",")[0]) > point.env_steps][0]
+    assert float(first_new.split(",")[6]) >= 0.2  # success_rate column
+    load_run(copy)
+
+
+def test_train_cli_resume_errors(tmp_path, trained):
+    out, _ = trained
+    res = run_cli("--resume", str(tmp_path / "nothing"))
+    assert res.returncode == 2 and "not a run folder" in res.stderr
+    res = run_cli("--resume", str(out), "--out", str(tmp_path / "elsewhere"))
+    assert res.returncode == 2 and "drop --out" in res.stderr
+    res = run_cli("--out", str(out))
+    assert res.returncode == 2 and "already holds files" in res.stderr

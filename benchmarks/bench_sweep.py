@@ -1,0 +1,101 @@
+"""The speed sweep's goals: the default grid (6 x 6 cells x 1,024 episodes)
+in <= 15 s wall including compile, cold and warm; evaluation throughput.
+
+    python benchmarks/bench_sweep.py [--run runs/NAME]
+
+Without --run it trains one (`train.py --num-envs 1024`) in a temporary
+folder. Then:
+- `python eval.py --run R --sweep speed` as a whole process, with an empty
+  compilation cache (cold) and again with the one it filled (warm); the
+  sweep's own time (printed by eval.py) is recorded too;
+- in-process, after compiling: episodes/s of one cell (1,024 episodes) and of
+  the whole grid at once.
+Saves benchmarks/results/bench_sweep.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._common import machine, save_json  # noqa: E402
+
+MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+
+
+def sweep_process(run: Path, cache: str, out: Path) -> dict:
+    cmd = [sys.executable, str(ROOT / "eval.py"), "--run", str(run), "--sweep", "speed", "--out", str(out),
+           "--cache", cache]
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr[-2000:])
+    inner = float(re.search(r"run\(s\) in ([0-9.]+) s", res.stdout).group(1))
+    return {"process_wall_s": round(wall, 2), "sweep_s": inner}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--run", default=None)
+    ap.add_argument("--episodes", type=int, default=1024)
+    args = ap.parse_args(argv)
+    work = Path(tempfile.mkdtemp(prefix="bench_sweep-"))
+    run = Path(args.run) if args.run else work / "run"
+    if not args.run:
+        subprocess.run([sys.executable, str(ROOT / "train.py"), "--out", str(run)], check=True, capture_output=True,
+                       cwd=ROOT)
+    cache = str(work / "cache")
+    cold = sweep_process(run, cache, work / "cold")
+    warm = sweep_process(run, cache, work / "warm")
+    print(f"eval.py --sweep speed: cold {cold['process_wall_s']:.1f} s (sweep {cold['sweep_s']:.1f} s), "
+          f"warm {warm['process_wall_s']:.1f} s (sweep {warm['sweep_s']:.1f} s)", flush=True)
+
+    from dronegates_jax.cli import prepare_jax_env
+
+    prepare_jax_env()
+    import jax
+    import numpy as np
+
+    from dronegates_jax import evaluation
+    from dronegates_jax.training import load_run
+
+    r = load_run(run)
+    params = r.env_params.replace(drone_speed_mult=1.0, gate_speed_mult=1.0)
+    horizon = int(params.max_steps)
+    one = jax.jit(lambda k: evaluation.rollout(r.policy, params, k, args.episodes, horizon, pred_error=False))
+    jax.block_until_ready(one(jax.random.PRNGKey(0)))
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(one(jax.random.PRNGKey(1)))
+    t_one = time.perf_counter() - t0
+    grid = evaluation.speed_grid(params, MULTS, MULTS)
+    fn = evaluation.make_sweep_fn(r.policy, args.episodes, horizon)
+    keys = jax.random.split(jax.random.PRNGKey(2), len(MULTS) ** 2)
+    jax.block_until_ready(fn(grid, keys))
+    t0 = time.perf_counter()
+    allres = jax.block_until_ready(fn(grid, keys))
+    t_all = time.perf_counter() - t0
+    cells = len(MULTS) ** 2
+    out = {"benchmark": "bench_sweep", "command": "python benchmarks/bench_sweep.py " + " ".join(argv or sys.argv[1:]),
+           "machine": machine(), "grid": f"{len(MULTS)} x {len(MULTS)}", "episodes_per_cell": args.episodes,
+           "eval_py_cold": cold, "eval_py_warm": warm, "goal": "default sweep <= 15 s wall including compile",
+           "one_cell_episodes_per_s": round(args.episodes / t_one),
+           "one_cell_mean_length": float(np.asarray(res["length"]).mean()),
+           "all_cells_at_once_episodes_per_s": round(cells * args.episodes / t_all),
+           "all_cells_at_once_s": round(t_all, 2)}
+    print(f"throughput: one cell {out['one_cell_episodes_per_s']:,} episodes/s; all {cells} cells at once "
+          f"{out['all_cells_at_once_episodes_per_s']:,} episodes/s ({t_all:.1f} s)")
+    path = save_json("bench_sweep", out)
+    print(f"saved {path}")
+
+
+if __name__ == "__main__":
+    main()
