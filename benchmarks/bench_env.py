@@ -61,6 +61,42 @@ def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
             "best_steps_per_s": round(n * steps / min(times))}
 
 
+def breakdown(n: int, steps: int, repeats: int) -> dict:
+    """Where the time of one imm step goes: the same scan over gate motion alone
+    (3 gates per env) and over the IMM filter alone (one step per env), in ms
+    per step of n envs, beside the whole env step."""
+    from dronegates_jax import env as core, gates, imm
+
+    params = dg.EnvParams()
+    cfg = core.filter_config(params)
+    g0 = jax.vmap(gates.sample, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
+    f0 = jax.vmap(imm.init, in_axes=(0, None))(jnp.tile(jnp.array([2.5, 1.5]), (n, 1)), cfg)
+
+    @jax.jit
+    def gate_run(g, params):
+        step = jax.vmap(gates.step, in_axes=(0, None))
+        return jax.lax.scan(lambda g, _: (step(g, params), None), g, None, steps)[0]
+
+    @jax.jit
+    def imm_run(f, key):
+        z = 0.01 * jax.random.normal(key, (steps, n, 2)) + jnp.array([2.5, 1.5])
+        step = jax.vmap(imm.step, in_axes=(0, 0, None))
+        return jax.lax.scan(lambda f, zt: (step(f, zt, cfg), None), f, z)[0]
+
+    def ms_per_step(fn, *args):
+        jax.block_until_ready(fn(*args))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times.append(time.perf_counter() - t0)
+        return round(1e3 * statistics.median(times) / steps, 4)
+
+    whole = measure(n, "imm", steps, repeats)
+    return {"num_envs": n, "env_step_ms": round(1e3 * whole["median_s"] / steps, 4),
+            "gate_motion_ms": ms_per_step(gate_run, g0, params), "imm_step_ms": ms_per_step(imm_run, f0, jax.random.PRNGKey(1))}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", type=int, nargs="+", default=[1, 256, 1024, 8192])
@@ -75,8 +111,11 @@ def main(argv=None) -> None:
             rows.append(row)
             print(f"{mode:6s} {n:6d} envs: {row['steps_per_s'] / 1e6:8.3f} M steps/s (median), "
                   f"best {row['best_steps_per_s'] / 1e6:.3f} M, first call {row['first_call_s']:.1f} s", flush=True)
+    parts = breakdown(max(args.envs), args.steps, args.repeats)
+    print(f"breakdown at {parts['num_envs']} envs, ms per step: whole env step {parts['env_step_ms']}, "
+          f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}", flush=True)
     path = save_json("bench_env", {"benchmark": "bench_env", "command": "python benchmarks/bench_env.py " + " ".join(argv or sys.argv[1:]),
-                                   "machine": machine(), "results": rows})
+                                   "machine": machine(), "results": rows, "breakdown": parts})
     print(f"saved {path}")
 
 

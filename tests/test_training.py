@@ -200,3 +200,28 @@ def test_train_cli_resume_errors(tmp_path, trained):
     assert res.returncode == 2 and "drop --out" in res.stderr
     res = run_cli("--out", str(out))
     assert res.returncode == 2 and "already holds files" in res.stderr
+
+
+@pytest.mark.slow
+def test_default_training_flies_the_course(tmp_path):
+    """The README's main job (train.py on defaults: 300k steps, 1,024 envs, IMM),
+    checked through load_run and the core reset/step in a plain loop over steps,
+    not through evaluation.py."""
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, str(ROOT / "train.py"), "--out", str(out)], capture_output=True,
+                         text=True, cwd=ROOT)
+    assert res.returncode == 0, res.stderr[-2000:]
+    run = load_run(out)
+    n, params = 1024, run.env_params
+    vstep = jax.jit(jax.vmap(dg.step, in_axes=(0, 0, 0, None)))
+    key = jax.random.PRNGKey(2024)
+    obs, state = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(jax.random.split(key, n), params)
+    done, success = np.zeros(n, bool), np.zeros(n, bool)
+    for _ in range(int(params.max_steps)):
+        key, k = jax.random.split(key)
+        obs, state, _, d, info = vstep(jax.random.split(k, n), state, run.policy(obs), params)
+        success |= ~done & np.asarray(info["success"], bool)
+        done |= np.asarray(d, bool)
+    assert done.all()
+    assert success.mean() >= 0.8, success.mean()  # 5 seeds: see benchmarks/results/bench_train.json
+    assert abs(success.mean() - run.summary["success_rate"]) < 0.05
