@@ -58,7 +58,7 @@ PAPER = dict(
     hidden=(64, 64), activation="tanh", distribution="normal", init="sb3", forward_bias=0.0,
     env={},
 )
-# The default: what reached >= 95 % success fastest in 300k steps on this
+# The default: what reached the highest success in 300k steps on this
 # machine (benchmarks/bench_train.py). Beyond the paper: a timeout is a
 # failure (-100, terminal, the elapsed-time fraction is in the observation),
 # potential-based lateral shaping (c = 2 per m, policy-invariant), the policy
