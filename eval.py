@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import fail, prepare_jax_env, progress_printer
+from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, writable_dir
 
 SWEEPS = ("speed",)
 DEFAULT_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
@@ -60,17 +60,6 @@ def check_mults(name: str, values):
     return values
 
 
-def writable(out: Path) -> Path:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        fail(f"--out {out} is not writable ({err.strerror}); choose another folder")
-    return out
-
-
 def main(argv=None) -> int:
     args = parse(argv)
     if args.sweep is not None and args.sweep not in SWEEPS:
@@ -82,7 +71,7 @@ def main(argv=None) -> int:
     drone_mults = check_mults("drone-mults", args.drone_mults)
     gate_mults = check_mults("gate-mults", args.gate_mults)
     run_dirs = [Path(r) for r in args.run] if args.run else [newest_run(Path(args.runs_dir))]
-    out = writable(Path(args.out) if args.out else run_dirs[0])
+    out = writable_dir(Path(args.out) if args.out else run_dirs[0])
     prepare_jax_env(devices=args.devices)
 
     import jax

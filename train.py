@@ -12,12 +12,11 @@ Ctrl-C stops cleanly; the last epoch's checkpoint stays loadable.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import fail, prepare_jax_env, progress_printer
+from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, writable_dir
 
 PRESETS = ("fast", "paper")
 OBS_MODES = ("imm", "cv", "none", "oracle")
@@ -68,13 +67,7 @@ def main(argv=None) -> int:
         out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         if out.exists() and any(out.iterdir()):
             fail(f"--out {out} already holds files; choose a new folder, or --resume it")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        fail(f"--out {out} is not writable ({err.strerror}); choose another folder")
+    writable_dir(out)
     prepare_jax_env(devices=args.devices)
 
     import dataclasses

@@ -1,13 +1,16 @@
-"""Shared helpers of the benchmark scripts: machine facts and atomic JSON output."""
+"""Shared helpers of the benchmark scripts: machine facts, train.py as a timed
+subprocess, and atomic JSON output."""
 
 from __future__ import annotations
 
-import json
 import os
 import platform
-import tempfile
+import subprocess
+import sys
+import time
 from pathlib import Path
 
+ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
@@ -24,15 +27,27 @@ def machine() -> dict:
     }
 
 
+def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:
+    """Runs ``train.py *args --out out [--cache cache]`` as its own process;
+    returns its whole-process wall time, summary.json and metrics.csv rows.
+    One process per run: a process that trains many times keeps every
+    compiled program and eventually runs out of memory for code."""
+    from dronegates_jax.io import read_float_csv, read_json
+
+    cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out)]
+    if cache:
+        cmd += ["--cache", cache]
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
+    return {"command": "python train.py " + " ".join(args), "process_wall_s": round(wall, 2),
+            "summary": read_json(out / "summary.json"), "metrics": read_float_csv(out / "metrics.csv")}
+
+
 def save_json(name: str, payload: dict) -> Path:
     """Writes benchmarks/results/<name>.json atomically and returns its path."""
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    path = RESULTS / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(dir=RESULTS, suffix=".tmp")
-    from dronegates_jax.io import _finite
+    from dronegates_jax.io import write_json
 
-    with os.fdopen(fd, "w") as f:
-        json.dump(_finite(payload), f, indent=2, allow_nan=False)
-        f.write("\n")
-    os.replace(tmp, path)
-    return path
+    return write_json(RESULTS / f"{name}.json", payload)

@@ -14,10 +14,8 @@ prints a Markdown table.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -25,23 +23,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, save_json  # noqa: E402
+from benchmarks._common import machine, save_json, train_process  # noqa: E402
 
 
 def run_cell(mode: str, seed: int, gate_mult: float, work: Path, cache: str | None) -> dict:
-    # One process per cell: a process that trains many times keeps every
-    # compiled program and eventually runs out of memory for code.
-    out = work / f"{mode}-g{gate_mult}-s{seed}"
-    cmd = [sys.executable, str(ROOT / "train.py"), "--obs-mode", mode, "--seed", str(seed),
-           "--gate-speed-mult", str(gate_mult), "--out", str(out)]
-    if cache:
-        cmd += ["--cache", cache]
-    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    if res.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
-    s = json.loads((out / "summary.json").read_text())
-    with open(out / "metrics.csv") as f:
-        rows = list(csv.DictReader(f))
+    r = train_process(["--obs-mode", mode, "--seed", str(seed), "--gate-speed-mult", str(gate_mult)],
+                      work / f"{mode}-g{gate_mult}-s{seed}", cache)
+    s, rows = r["summary"], r["metrics"]
     reach = [int(r["env_steps"]) for r in rows if float(r["success_rate"]) >= 0.9]
     return {"obs_mode": mode, "seed": seed, "gate_speed_mult": gate_mult, "success_rate": s["success_rate"],
             "steps_to_90": reach[0] if reach else None, "reward_per_action": s["reward_per_action"],

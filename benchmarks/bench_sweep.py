@@ -81,7 +81,7 @@ def main(argv=None) -> None:
     keys = jax.random.split(jax.random.PRNGKey(2), len(MULTS) ** 2)
     jax.block_until_ready(fn(grid, keys))
     t0 = time.perf_counter()
-    allres = jax.block_until_ready(fn(grid, keys))
+    jax.block_until_ready(fn(grid, keys))
     t_all = time.perf_counter() - t0
     cells = len(MULTS) ** 2
     out = {"benchmark": "bench_sweep", "command": "python benchmarks/bench_sweep.py " + " ".join(argv or sys.argv[1:]),

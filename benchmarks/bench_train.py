@@ -19,33 +19,15 @@ Saves benchmarks/results/bench_train.json.
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, save_json  # noqa: E402
-
-
-def train_run(args: list[str], cache: str, out: Path) -> dict:
-    cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out), "--cache", cache]
-    t0 = time.perf_counter()
-    res = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    wall = time.perf_counter() - t0
-    if res.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
-    summary = json.loads((out / "summary.json").read_text())
-    with open(out / "metrics.csv") as f:
-        rows = list(csv.DictReader(f))
-    return {"command": "python train.py " + " ".join(args), "process_wall_s": round(wall, 2),
-            "summary": summary, "metrics": rows}
+from benchmarks._common import machine, save_json, train_process  # noqa: E402
 
 
 def steady_sps(rows: list[dict]) -> float:
@@ -66,8 +48,8 @@ def main(argv=None) -> None:
                  "machine": machine()}
     if "timing" in args.parts:
         cold_cache = str(work / "cold-cache")
-        cold = train_run(["--num-envs", "1024"], cold_cache, work / "cold")
-        warm = train_run(["--num-envs", "1024"], cold_cache, work / "warm")
+        cold = train_process(["--num-envs", "1024"], work / "cold", cold_cache)
+        warm = train_process(["--num-envs", "1024"], work / "warm", cold_cache)
         out["timing"] = {
             "cold_process_s": cold["process_wall_s"], "warm_process_s": warm["process_wall_s"],
             "cold_compile_s": cold["summary"]["compile_seconds"], "warm_compile_s": warm["summary"]["compile_seconds"],
@@ -78,7 +60,7 @@ def main(argv=None) -> None:
     if "seeds" in args.parts:
         runs = []
         for seed in args.seeds:
-            r = train_run(["--num-envs", "1024", "--seed", str(seed)], cache, work / f"seed{seed}")
+            r = train_process(["--num-envs", "1024", "--seed", str(seed)], work / f"seed{seed}", cache)
             s = r["summary"]
             runs.append({"seed": seed, "success_rate": s["success_rate"], "reward_per_action": s["reward_per_action"],
                          "mean_episode_length": s["mean_episode_length"], "episodes": s["episodes"],
@@ -95,7 +77,7 @@ def main(argv=None) -> None:
     if "scaling" in args.parts:
         rows = []
         for n in args.envs:
-            r = train_run(["--num-envs", str(n)], cache, work / f"envs{n}")
+            r = train_process(["--num-envs", str(n)], work / f"envs{n}", cache)
             s = r["summary"]
             rows.append({"num_envs": n, "steady_steps_per_s": round(steady_sps(r["metrics"])),
                          "peak_rss_mb": s.get("peak_rss_mb"), "success_rate": s["success_rate"],

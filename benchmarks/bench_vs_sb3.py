@@ -18,8 +18,6 @@ benchmarks/results/bench_vs_sb3.json.
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import tempfile
 import time
@@ -28,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, save_json  # noqa: E402
+from benchmarks._common import machine, save_json, train_process  # noqa: E402
 
 
 def sb3_run(env_kwargs: dict, timesteps: int, seed: int) -> dict:
@@ -91,13 +89,9 @@ def main(argv=None) -> None:
     # ours: the whole process, cold (empty cache) then warm
     ours = {}
     for label in ("cold", "warm"):
-        out = work / f"ours-{label}"
-        cmd = [sys.executable, str(ROOT / "train.py"), "--num-envs", "1024", "--timesteps", str(args.timesteps),
-               "--seed", str(args.seed), "--out", str(out), "--cache", str(work / "cache")]
-        t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT)
-        ours[label] = {"process_wall_s": round(time.perf_counter() - t0, 2),
-                       "summary": json.loads((out / "summary.json").read_text())}
+        r = train_process(["--num-envs", "1024", "--timesteps", str(args.timesteps), "--seed", str(args.seed)],
+                          work / f"ours-{label}", str(work / "cache"))
+        ours[label] = {"process_wall_s": r["process_wall_s"], "summary": r["summary"]}
         print(f"ours ({label}): {ours[label]['process_wall_s']:.1f} s, "
               f"success {100 * ours[label]['summary']['success_rate']:.1f} %", flush=True)
     ours_eval = evaluation.evaluate(load_run(work / "ours-warm").policy, params, key, args.episodes)

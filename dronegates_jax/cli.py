@@ -9,12 +9,26 @@ import os
 import sys
 import time
 import warnings
+from pathlib import Path
 
 
 def fail(message: str, code: int = 2):
     """Prints ``error: message`` (one line) to stderr and exits with ``code``."""
     print(f"error: {message}", file=sys.stderr, flush=True)
     raise SystemExit(code)
+
+
+def writable_dir(out: Path) -> Path:
+    """Creates ``out`` if needed and proves it takes a file, or fails (exit 2)
+    with a one-line message, before any long work starts."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as err:
+        fail(f"--out {out} is not writable ({err.strerror}); choose another folder")
+    return out
 
 
 def prepare_jax_env(devices: int = 1) -> None:

@@ -12,8 +12,6 @@ test courses (keys never used in training) and draws:
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 
 import jax
@@ -21,7 +19,7 @@ import numpy as np
 
 from dronegates_jax import plots
 from dronegates_jax.evaluation import rollout
-from dronegates_jax.io import atomic_write_bytes
+from dronegates_jax.io import atomic_write_bytes, read_float_csv
 
 plt = plots.plt
 TEST_COURSES = 2**31 - 17  # base key of the fixed test courses (training keys are small integers)
@@ -185,8 +183,7 @@ def write_all(run, folder: str | Path, key=None) -> list[Path]:
     paths = [fig4(main, params, folder / "fig4_imm_error.png")]
     metrics = run.path / "metrics.csv"
     if metrics.is_file():
-        with open(metrics) as f:
-            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        rows = read_float_csv(metrics)
         if rows:
             paths.append(plots.training_curve(rows, folder / "fig5_training_curve.png"))
     paths.append(fig6(eps[:4], params, folder / "fig6_trajectories_3d.png"))

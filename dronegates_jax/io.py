@@ -4,6 +4,7 @@ half-written file."""
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -58,3 +59,9 @@ def read_json(path: str | Path) -> Any:
         return json.loads(Path(path).read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path} is not valid JSON: {err}") from None
+
+
+def read_float_csv(path: str | Path) -> list[dict[str, float]]:
+    """Rows of a CSV file with a header and numeric cells (e.g. metrics.csv)."""
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]

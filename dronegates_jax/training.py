@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 import time
 from pathlib import Path
@@ -28,7 +27,7 @@ from flax import serialization
 
 from dronegates_jax import env as core
 from dronegates_jax.cli import quiet_stdout
-from dronegates_jax.io import atomic_write_bytes, read_json, write_json
+from dronegates_jax.io import atomic_write_bytes, read_float_csv, read_json, write_json
 from dronegates_jax.params import OBS_MODES, EnvParams
 
 with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
@@ -590,13 +589,8 @@ def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
         config = TrainConfig(**run.config["train"])
     except (KeyError, TypeError) as err:
         raise RunError(f"{Path(path) / CONFIG_FILE} has no usable training settings ({err}); it cannot be resumed")
-    rows = []
     metrics = Path(path) / METRICS_FILE
-    if metrics.is_file():
-        import csv
-
-        with open(metrics) as f:
-            rows = [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+    rows = read_float_csv(metrics) if metrics.is_file() else []
     steps = int((run.summary or {}).get("env_steps") or (rows[-1]["env_steps"] if rows else 0))
     if steps <= 0:
         raise RunError(f"{path} has no completed epoch to resume from; start a new run")
