@@ -85,9 +85,8 @@ def main(argv=None) -> int:
         if more < 1:
             fail(f"--resume {out}: the run already finished its {resume.env_steps:,} steps; "
                  "pass --timesteps N to train N more")
-        # a fresh seed per continuation, so the new steps do not replay the first ones
-        config = dataclasses.replace(config, timesteps=more, seed=config.seed + 1000 * (1 + len(
-            resume.config.get("continuations", []))), tensorboard=args.tensorboard or config.tensorboard)
+        # the seed stays: the trainer state carries the key the run would have used next
+        config = dataclasses.replace(config, timesteps=more, tensorboard=args.tensorboard or config.tensorboard)
         print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
     else:
         speeds = {k: v for k, v in (("drone_speed_mult", args.drone_speed_mult),
@@ -105,7 +104,7 @@ def main(argv=None) -> int:
     bar = progress_printer("train")
     try:
         summary = train(config, out, progress=bar, compile_cache=args.cache, resume=resume).summary
-    except ConfigError as err:
+    except (ConfigError, RunError) as err:
         fail(str(err))
     except KeyboardInterrupt:
         bar.close()

@@ -1,9 +1,12 @@
-"""Brax PPO driver: presets, the network, a run folder, checkpoints and ``load_run``.
+"""PPO training on the course: presets, the network, a run folder, checkpoints and ``load_run``.
 
 A run folder (what ``train`` writes) holds:
   config.json        everything needed to rebuild the env and the network
   policy.msgpack     (normaliser, policy, value) parameters, flax msgpack; rewritten
                      atomically after every epoch, so an interrupted run is loadable
+  trainer_state.msgpack  the whole PPO state after the last epoch (optimiser moments,
+                     parameters, normaliser, env steps, the envs mid-episode, the key),
+                     so ``train.py --resume`` continues exactly where the run stopped
   snapshots/         policy.msgpack at a few intermediate steps (Figure 7)
   metrics.csv        env steps, wall time, episode reward / length / success, steps/s
   summary.json       final evaluation on fresh episodes at nominal speeds, timings
@@ -33,9 +36,9 @@ from dronegates_jax.params import OBS_MODES, EnvParams
 with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
     from brax.training.acme import running_statistics, specs
     from brax.training.agents.ppo import networks as ppo_networks
-    from brax.training.agents.ppo import train as ppo
 
 CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
+TRAINER_FILE = "trainer_state.msgpack"
 SNAPSHOT_DIR = "snapshots"
 PROBE_EPISODES = 128  # fresh evaluation episodes at every epoch boundary (and the final chunk size)
 
@@ -419,21 +422,21 @@ def _env_params(config: TrainConfig, spec: dict[str, Any]) -> EnvParams:
 
 
 def plan_epochs(config: TrainConfig, spec: dict[str, Any]) -> tuple[int, int]:
-    """(Brax's num_evals, env steps it will run). Brax rounds num_timesteps up
-    to a whole number of training steps in each of num_evals - 1 epochs; pick
-    the epoch count nearest ``config.num_epochs`` whose overshoot stays within
-    2 % (plus one training step), else the one that overshoots least."""
+    """(epochs, training steps per epoch) for ``config.timesteps``. As Brax's
+    ppo.train does with num_evals, the timesteps are rounded up to a whole
+    number of training steps in each epoch; the epoch count is the one nearest
+    ``config.num_epochs`` whose overshoot stays within 2 % (plus one training
+    step), else the one that overshoots least."""
     per_step = spec["batch_size"] * spec["unroll_length"] * spec["num_minibatches"]
 
-    def steps(num_evals):
-        epochs = max(num_evals - 1, 1)
-        return epochs * math.ceil(config.timesteps / (epochs * per_step)) * per_step
+    def per_epoch(epochs):
+        return math.ceil(config.timesteps / (epochs * per_step))
 
-    want = config.num_epochs + 1
     slack = 1.02 * config.timesteps + per_step  # overshoot we accept to keep the epochs asked for
-    candidates = range(max(2, want // 2), 2 * want + 1)
-    best = min(candidates, key=lambda n: (steps(n) > slack, abs(n - want), steps(n)))
-    return best, steps(best)
+    candidates = range(max(1, (config.num_epochs + 1) // 2 - 1), 2 * config.num_epochs + 2)
+    best = min(candidates, key=lambda e: (e * per_epoch(e) * per_step > slack, abs(e - config.num_epochs),
+                                          e * per_epoch(e)))
+    return best, per_epoch(best)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -449,15 +452,17 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     """Trains a policy with Brax PPO and writes the run folder ``out``.
 
     With ``resume`` (see ``resume_point``) it continues that run in its own
-    folder: parameters and observation normaliser restored, env steps counted
-    on from the checkpoint, metrics appended, the continuation recorded in
-    config.json and summary.json. Brax's trainer does not expose its optimiser
-    state, so Adam's moments restart at the continuation.
+    folder from its trainer_state.msgpack: optimiser moments, parameters,
+    normaliser, env-step count, the envs mid-episode and the key are restored,
+    so finishing the rest of the plan gives the run an uninterrupted one would
+    have given (a test checks this bit for bit). Metrics are appended and the
+    continuation is recorded in config.json and summary.json.
 
     On KeyboardInterrupt the last epoch's checkpoint stays loadable,
     summary.json records the interruption, and the KeyboardInterrupt is
     re-raised."""
     from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
+    from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
 
     t_start = time.perf_counter()
     spec = config.resolved()
@@ -470,17 +475,26 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     timer = CompileTimer()
     env_params = _env_params(config, spec)
     env = DroneGatesEnv(env_params)
-    num_evals, planned = plan_epochs(config, spec)
+    epochs, per_epoch = plan_epochs(config, spec)
+    per_step = spec["batch_size"] * spec["unroll_length"] * spec["num_minibatches"]
+    if resume and resume.steps_per_epoch and config.timesteps % (resume.steps_per_epoch * per_step) == 0:
+        # whole epochs of the run being continued: keep its epoch length, so the
+        # continuation runs the same program an uninterrupted run would have
+        per_epoch = resume.steps_per_epoch
+        epochs = config.timesteps // (per_epoch * per_step)
+    planned = epochs * per_epoch * per_step
     start = resume.env_steps if resume else 0
     total = start + planned
     continuations = list(resume.config.get("continuations", [])) if resume else []
     if resume:
-        continuations.append({"from_env_steps": start, "added_env_steps": planned,
-                              "seed": config.seed, "optimizer_state": "reinitialised (Brax does not expose it)"})
+        continuations.append({"from_env_steps": start, "added_env_steps": planned, "seed": config.seed,
+                              "optimizer_state": "restored" if resume.trainer_state else
+                              f"reinitialised (no {TRAINER_FILE} in the run)"})
     write_json(out / CONFIG_FILE, {
         "train": dataclasses.asdict(config), "spec": {k: (list(v) if isinstance(v, tuple) else v)
                                                      for k, v in spec.items()},
         "env_params": env_params_to_json(env_params), "planned_env_steps": total,
+        "training_steps_per_epoch": per_epoch,
         "continuations": continuations, "versions": _versions(),
         "compile_cache": str(cache) if cache else None,
     })
@@ -491,7 +505,8 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         writer = SummaryWriter(str(out / "tensorboard"))
 
     rows: list[dict[str, float]] = list(resume.rows) if resume else []
-    state = {"snap_steps": [start + s for s in _snapshot_steps(planned, config.snapshots)], "checkpoint_step": None}
+    state = {"snap_steps": [s for s in _snapshot_steps(total, config.snapshots) if s > start],
+             "checkpoint_step": None}
     horizon = int(env_params.max_steps)
     # Progress comes from fresh evaluation episodes at every epoch boundary
     # (not from Brax's per-step training-metrics callback: a host callback
@@ -499,12 +514,17 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     probe = make_evaluator(spec, PROBE_EPISODES, horizon)
     probe_key = jax.random.PRNGKey(20_000 + config.seed)
 
-    def on_params(step, make_policy, params):
-        if int(step) == 0:
-            return
-        step = start + int(step)
+    loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
+                   network_factory(spec), config.num_envs, config.devices, per_epoch)
+
+    offset = {"steps": 0}  # env steps the loop's own count lacks (a parameters-only resume)
+
+    def checkpoint(loop_state):
+        step = offset["steps"] + loop.env_steps(loop_state)
+        params = loop.params(loop_state)
         data = params_to_bytes(params)
         atomic_write_bytes(out / POLICY_FILE, data)
+        atomic_write_bytes(out / TRAINER_FILE, loop.to_bytes(loop_state))
         state["checkpoint_step"] = step
         while state["snap_steps"] and step >= state["snap_steps"][0]:
             state["snap_steps"].pop(0)
@@ -515,7 +535,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
                "episode_reward": float(res["return"].mean()), "episode_reward_std": float(res["return"].std()),
                "episode_length": float(res["length"].mean()), "episode_length_std": float(res["length"].std()),
                "success_rate": float(res["success"].mean()), "gates_passed": float(res["gates_passed"].mean()),
-               "steps_per_s": round(step / wall, 1)}
+               "steps_per_s": round((step - start) / wall, 1)}
         rows.append(row)
         _write_metrics(out / METRICS_FILE, rows)
         if writer is not None:
@@ -527,19 +547,19 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
 
     interrupted = False
     try:
-        _, params, _ = ppo.train(
-            env, num_timesteps=config.timesteps, num_envs=config.num_envs, episode_length=env.episode_length,
-            wrap_env_fn=wrap_for_training, max_devices_per_host=config.devices, seed=config.seed,
-            learning_rate=spec["learning_rate"], discounting=spec["discounting"], gae_lambda=spec["gae_lambda"],
-            clipping_epsilon=spec["clipping_epsilon"], entropy_cost=spec["entropy_cost"],
-            normalize_advantage=spec["normalize_advantage"], max_grad_norm=spec["max_grad_norm"],
-            vf_loss_coefficient=spec["vf_loss_coefficient"], reward_scaling=spec["reward_scaling"],
-            unroll_length=spec["unroll_length"], batch_size=spec["batch_size"],
-            num_minibatches=spec["num_minibatches"], num_updates_per_batch=spec["num_updates_per_batch"],
-            normalize_observations=spec["normalize_observations"], network_factory=network_factory(spec),
-            num_evals=num_evals, run_evals=False, policy_params_fn=on_params,
-            restore_params=resume.params if resume else None)
-        atomic_write_bytes(out / POLICY_FILE, params_to_bytes(params))
+        if resume and resume.trainer_state:
+            try:
+                loop_state = loop.from_bytes(resume.trainer_state, loop.init(config.seed))
+            except ValueError as err:
+                raise RunError(f"{out / TRAINER_FILE}: {err}") from None
+        else:  # a fresh run, or a run from before trainer_state.msgpack: parameters only
+            loop_state = loop.init(config.seed + 1000 * len(continuations),
+                                   restore_params=resume.params if resume else None)
+            offset["steps"] = start
+        for _ in range(epochs):
+            loop_state, _ = loop.epoch(loop_state)
+            checkpoint(loop_state)
+        params = loop.params(loop_state)
     except KeyboardInterrupt:
         interrupted = True
     train_seconds = time.perf_counter() - t_start
@@ -574,16 +594,23 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
 
 @dataclasses.dataclass(frozen=True)
 class Resume:
-    """Where a run stopped: its config, parameters, env steps and metrics rows."""
+    """Where a run stopped: its config, parameters, env steps, metrics rows and,
+    where the run has one, its trainer_state.msgpack (bytes) and epoch length
+    (training steps per epoch)."""
 
     config: dict[str, Any]
     params: Any
     env_steps: int
     rows: list[dict[str, float]]
+    trainer_state: bytes | None = None
+    steps_per_epoch: int | None = None
 
 
 def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
-    """The TrainConfig and checkpoint to continue the run in ``path`` (raises RunError)."""
+    """The TrainConfig and checkpoint to continue the run in ``path`` (raises RunError).
+    The env-step count is the trainer state's own where there is one (the
+    checkpoint the continuation starts from), else the summary's or the last
+    metrics row's."""
     run = load_run(path)
     try:
         config = TrainConfig(**run.config["train"])
@@ -591,11 +618,27 @@ def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
         raise RunError(f"{Path(path) / CONFIG_FILE} has no usable training settings ({err}); it cannot be resumed")
     metrics = Path(path) / METRICS_FILE
     rows = read_float_csv(metrics) if metrics.is_file() else []
-    steps = int((run.summary or {}).get("env_steps") or (rows[-1]["env_steps"] if rows else 0))
+    trainer_file = Path(path) / TRAINER_FILE
+    trainer_state = trainer_file.read_bytes() if trainer_file.is_file() else None
+    if trainer_state is not None:
+        steps = _trainer_env_steps(trainer_state, trainer_file)
+    else:
+        steps = int((run.summary or {}).get("env_steps") or (rows[-1]["env_steps"] if rows else 0))
     if steps <= 0:
         raise RunError(f"{path} has no completed epoch to resume from; start a new run")
     rows = [r for r in rows if r["env_steps"] <= steps]
-    return config, Resume(config=run.config, params=run.params, env_steps=steps, rows=rows)
+    per_epoch = run.config.get("training_steps_per_epoch")
+    return config, Resume(config=run.config, params=run.params, env_steps=steps, rows=rows,
+                          trainer_state=trainer_state, steps_per_epoch=int(per_epoch) if per_epoch else None)
+
+
+def _trainer_env_steps(data: bytes, where: Path) -> int:
+    try:
+        count = serialization.msgpack_restore(data)["training"]["env_steps"]
+        return (int(count["hi"]) << 32) | int(count["lo"])
+    except Exception as err:  # msgpack raises several types for bad bytes
+        raise RunError(f"{where} is not a readable trainer state ({type(err).__name__}); "
+                       "delete it to resume from policy.msgpack alone") from None
 
 
 def _snapshot_steps(total: int, n: int) -> list[int]:

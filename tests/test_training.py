@@ -44,7 +44,8 @@ def test_reduced_run_learns(trained):
 
 def test_run_folder_contents(trained):
     out, result = trained
-    for name in ["config.json", "policy.msgpack", "metrics.csv", "summary.json", "training_curve.png"]:
+    for name in ["config.json", "policy.msgpack", "trainer_state.msgpack", "metrics.csv", "summary.json",
+                 "training_curve.png"]:
         assert (out / name).is_file(), name
     assert len(list((out / "snapshots").glob("step_*.msgpack"))) >= 2
     summary = json.loads((out / "summary.json").read_text())
@@ -88,7 +89,11 @@ def test_snapshots_load_in_order(trained):
     assert snaps[0][1](obs).shape == (2, 3)
 
 
-def test_interrupted_run_leaves_a_loadable_checkpoint(tmp_path):
+@pytest.fixture(scope="module")
+def interrupted(tmp_path_factory):
+    """SMALL stopped by Ctrl-C (a KeyboardInterrupt from the progress callback)
+    at its second epoch boundary."""
+    out = tmp_path_factory.mktemp("interrupted")
     calls = []
 
     def stop_at_second_epoch(p):
@@ -97,12 +102,67 @@ def test_interrupted_run_leaves_a_loadable_checkpoint(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train(TrainConfig(**{**SMALL, "timesteps": 60_000, "num_epochs": 6}), tmp_path,
-              progress=stop_at_second_epoch, compile_cache="off")
-    summary = json.loads((tmp_path / "summary.json").read_text())
+        train(TrainConfig(**SMALL), out, progress=stop_at_second_epoch, compile_cache="off")
+    return out, calls
+
+
+def test_interrupted_run_leaves_a_loadable_checkpoint(interrupted):
+    out, calls = interrupted
+    summary = json.loads((out / "summary.json").read_text())
     assert summary["interrupted"] is True and summary["env_steps"] == calls[-1]
-    run = load_run(tmp_path)
+    run = load_run(out)
     assert run.policy(jnp.zeros(dg.OBS_SIZE)).shape == (3,)
+
+
+def test_resume_finishes_the_run_an_uninterrupted_one_would_have(trained, interrupted, tmp_path):
+    import shutil
+
+    from dronegates_jax.training import resume_point
+
+    out, result = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(interrupted[0], copy)
+    config, point = resume_point(copy)
+    assert point.env_steps == interrupted[1][-1] and point.trainer_state is not None
+    remaining = result.summary["env_steps"] - point.env_steps
+    res = train(dataclasses.replace(config, timesteps=remaining), copy, compile_cache="off", resume=point)
+    # optimiser moments, normaliser, envs mid-episode and key all restored: the same bytes
+    assert (copy / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
+    assert (copy / "trainer_state.msgpack").read_bytes() == (out / "trainer_state.msgpack").read_bytes()
+    assert sorted(p.name for p in (copy / "snapshots").iterdir()) == sorted(p.name for p in (out / "snapshots").iterdir())
+    assert metric_columns(copy) == metric_columns(out)
+    s = res.summary
+    assert s["success_rate"] == result.summary["success_rate"] and s["env_steps"] == result.summary["env_steps"]
+    cont = json.loads((copy / "config.json").read_text())["continuations"]
+    assert s["continuations"] == cont and len(cont) == 1
+    assert cont[0]["from_env_steps"] == point.env_steps and cont[0]["optimizer_state"] == "restored"
+
+
+def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
+    """A run folder without trainer_state.msgpack (an older version's) resumes
+    from policy.msgpack: parameters and normaliser, fresh optimiser and envs."""
+    import shutil
+
+    from dronegates_jax.training import resume_point
+
+    out, result = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "trainer_state.msgpack").unlink()
+    config, point = resume_point(copy)
+    assert point.env_steps == result.summary["env_steps"] and point.trainer_state is None
+    before = (copy / "policy.msgpack").read_bytes()
+    res = train(dataclasses.replace(config, timesteps=20_000), copy, compile_cache="off", resume=point)
+    s = res.summary
+    assert s["env_steps"] > point.env_steps and s["continuations"][0]["optimizer_state"].startswith("reinitialised")
+    rows = (copy / "metrics.csv").read_text().strip().splitlines()[1:]
+    steps = [int(r.split(",")[0]) for r in rows]
+    assert steps == sorted(steps) and steps[-1] == s["env_steps"]
+    assert (copy / "policy.msgpack").read_bytes() != before  # it trained on
+    # It started from the checkpoint, not from scratch: its first new evaluation is far above untrained.
+    first_new = [r for r in rows if int(r.split(",")[0]) > point.env_steps][0]
+    assert float(first_new.split(",")[6]) >= 0.2  # success_rate column
+    load_run(copy)
 
 
 @pytest.mark.parametrize("change,needle", [
@@ -125,6 +185,13 @@ def test_load_run_errors(tmp_path, trained):
     (tmp_path / "a").mkdir()
     with pytest.raises(RunError, match="config.json is missing"):
         load_run(tmp_path / "a")
+
+
+def metric_columns(folder):
+    """metrics.csv without its wall-clock columns."""
+    rows = (folder / "metrics.csv").read_text().splitlines()
+    keep = [i for i, c in enumerate(rows[0].split(",")) if c not in ("wall_seconds", "steps_per_s")]
+    return [[r.split(",")[i] for i in keep] for r in rows]
 
 
 def run_cli(*args, cwd=ROOT):
@@ -154,42 +221,9 @@ def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_
     train(TrainConfig(**SMALL), again, compile_cache="off")
     assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
 
-    def metrics(folder):  # all but wall-clock columns
-        rows = (folder / "metrics.csv").read_text().splitlines()
-        keep = [i for i, c in enumerate(rows[0].split(",")) if c not in ("wall_seconds", "steps_per_s")]
-        return [[r.split(",")[i] for i in keep] for r in rows]
-
-    assert metrics(again) == metrics(out)
+    assert metric_columns(again) == metric_columns(out)
     a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
     assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
-
-
-def test_resume_continues_the_run(trained, tmp_path):
-    import shutil
-
-    from dronegates_jax.training import resume_point
-
-    out, result = trained
-    copy = tmp_path / "copy"
-    shutil.copytree(out, copy)
-    config, point = resume_point(copy)
-    assert point.env_steps == result.summary["env_steps"] and config.num_envs == SMALL["num_envs"]
-    before = (copy / "policy.msgpack").read_bytes()
-    res = train(dataclasses.replace(config, timesteps=20_000, seed=config.seed + 1000), copy,
-                compile_cache="off", resume=point)
-    s = res.summary
-    assert s["env_steps"] > point.env_steps and len(s["continuations"]) == 1
-    assert s["continuations"][0]["from_env_steps"] == point.env_steps
-    rows = (copy / "metrics.csv").read_text().strip().splitlines()[1:]
-    steps = [int(r.split(",")[0]) for r in rows]
-    assert steps == sorted(steps) and steps[-1] == s["env_steps"]
-    assert len(steps) > len((out / "metrics.csv").read_text().strip().splitlines()[1:])
-    assert (copy / "policy.msgpack").read_bytes() != before  # it trained on
-    assert json.loads((copy / "config.json").read_text())["continuations"][0]["from_env_steps"] == point.env_steps
-    # It started from the checkpoint, not from scratch: its first new evaluation is far above untrained.
-    first_new = [r for r in rows if int(r.split(",")[0]) > point.env_steps][0]
-    assert float(first_new.split(",")[6]) >= 0.2  # success_rate column
-    load_run(copy)
 
 
 def test_train_cli_resume_errors(tmp_path, trained):
@@ -200,6 +234,14 @@ def test_train_cli_resume_errors(tmp_path, trained):
     assert res.returncode == 2 and "drop --out" in res.stderr
     res = run_cli("--out", str(out))
     assert res.returncode == 2 and "already holds files" in res.stderr
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "trainer_state.msgpack").write_bytes(b"\x00truncated")
+    res = run_cli("--resume", str(copy), "--timesteps", "1000")
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1 and "not a readable trainer state" in lines[0], res.stderr
 
 
 @pytest.mark.slow

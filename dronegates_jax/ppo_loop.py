@@ -1,0 +1,262 @@
+"""PPO's training loop, assembled from Brax's own pieces, with its whole state exposed.
+
+``brax.training.agents.ppo.train`` runs the loop internally and returns only
+(normaliser, policy, value): the optimiser's moments, the environments' states
+and the random key stay inside, so a run cannot be checkpointed and continued
+where it stopped. This module is the same loop, built from the same Brax parts
+(``ppo.losses.compute_ppo_loss``, ``gradients.loss_and_pgrad``,
+``acting.generate_unroll``, ``running_statistics``, the same optax chain, the
+same key splits and the same ``pmap``), stepped one epoch at a time by the
+caller, with a ``LoopState`` that holds everything. For the same settings it
+gives Brax's parameters (tests/test_ppo_loop.py checks this against
+``ppo.train``), and a run restored from a saved ``LoopState`` continues
+exactly as if it had never stopped.
+
+Shapes: ``D`` local devices, ``N`` envs in all (``N / D`` per device; with
+several processes, as in ppo.train, ``N / (D * processes)`` per device — the
+multi-process path follows Brax's but has not been run across hosts here).
+``LoopState.training`` and ``LoopState.env_state`` carry a leading device axis
+``D``; ``LoopState.key`` is the host-side key of the next epoch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any, Callable
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization
+
+from dronegates_jax.cli import quiet_stdout
+
+with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
+    from brax import envs
+    from brax.training import acting, gradients, types
+    from brax.training.acme import running_statistics, specs
+    from brax.training.agents.ppo import losses as ppo_losses
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo.train import TrainingState
+
+AXIS = "i"  # the pmap axis Brax's trainer uses
+
+
+@flax.struct.dataclass
+class LoopState:
+    """Everything a PPO run needs to continue: optimiser state, parameters,
+    normaliser and env-step count (``training``, Brax's TrainingState, one copy
+    per device), the environments mid-episode (``env_state``, (D, N/D, ...))
+    and the key of the next epoch (``key``, (2,) uint32, on the host)."""
+
+    training: TrainingState
+    env_state: envs.State
+    key: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOSettings:
+    """Brax ppo.train's hyperparameters (same names and meaning)."""
+
+    learning_rate: float
+    discounting: float
+    gae_lambda: float
+    clipping_epsilon: float
+    entropy_cost: float
+    normalize_advantage: bool
+    max_grad_norm: float | None
+    vf_loss_coefficient: float
+    reward_scaling: float
+    unroll_length: int
+    batch_size: int
+    num_minibatches: int
+    num_updates_per_batch: int
+    normalize_observations: bool
+
+    @classmethod
+    def from_spec(cls, spec: dict[str, Any]) -> "PPOSettings":
+        return cls(**{f.name: spec[f.name] for f in dataclasses.fields(cls)})
+
+    @property
+    def env_steps_per_training_step(self) -> int:
+        return self.batch_size * self.unroll_length * self.num_minibatches
+
+
+class PPOLoop:
+    """Brax's PPO over a wrapped (auto-resetting, vectorised) Brax env.
+
+    ``init(seed)`` builds the first LoopState exactly as ``ppo.train`` does;
+    ``epoch(state)`` runs ``training_steps_per_epoch`` training steps (one
+    rollout of N x unroll_length x (batch_size * num_minibatches / N) steps and
+    ``num_updates_per_batch`` passes of minibatch SGD each) and returns the next
+    LoopState and the epoch's mean loss metrics. One compile serves every epoch."""
+
+    def __init__(self, env: envs.Env, settings: PPOSettings, network_factory: Callable, num_envs: int,
+                 devices: int, training_steps_per_epoch: int):
+        s = settings
+        if (s.batch_size * s.num_minibatches) % num_envs or num_envs % devices:
+            raise ValueError(f"{num_envs} envs do not split into {s.num_minibatches} minibatches of "
+                             f"{s.batch_size} on {devices} devices")
+        self.env, self.settings, self.num_envs, self.devices = env, s, num_envs, devices
+        self.training_steps_per_epoch = int(training_steps_per_epoch)
+        self.env_steps_per_epoch = self.training_steps_per_epoch * s.env_steps_per_training_step
+        self.obs_size = int(env.observation_size)
+        normalize = running_statistics.normalize if s.normalize_observations else (lambda x, y: x)
+        self.network = network_factory((self.obs_size,), env.action_size, preprocess_observations_fn=normalize)
+        self.make_policy = ppo_networks.make_inference_fn(self.network)
+        adam = optax.adam(learning_rate=s.learning_rate)
+        self.optimizer = (optax.chain(optax.clip_by_global_norm(s.max_grad_norm), adam)
+                          if s.max_grad_norm is not None else adam)
+        loss_fn = functools.partial(
+            ppo_losses.compute_ppo_loss, ppo_network=self.network, entropy_cost=s.entropy_cost,
+            discounting=s.discounting, reward_scaling=s.reward_scaling, gae_lambda=s.gae_lambda,
+            clipping_epsilon=s.clipping_epsilon, normalize_advantage=s.normalize_advantage,
+            vf_coefficient=s.vf_loss_coefficient)
+        self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
+        self._reset = jax.pmap(env.reset, axis_name=AXIS)
+        self._epoch = jax.pmap(self._training_epoch, axis_name=AXIS, donate_argnums=(0, 1))
+
+    # -- the state ------------------------------------------------------------------
+
+    def init(self, seed: int, restore_params: Any = None) -> LoopState:
+        """The first LoopState for ``seed`` (Brax's key splits); ``restore_params``
+        (normaliser, policy, value) replaces the initial parameters as Brax's
+        ``restore_params`` does (the optimiser starts fresh)."""
+        key = jax.random.PRNGKey(seed)
+        global_key, local_key = jax.random.split(key)
+        local_key = jax.random.fold_in(local_key, jax.process_index())
+        local_key, key_env, _eval_key = jax.random.split(local_key, 3)
+        key_policy, key_value = jax.random.split(global_key)
+        # as ppo.train: each process steps num_envs / process_count of the envs
+        key_envs = jax.random.split(key_env, self.num_envs // jax.process_count())
+        key_envs = key_envs.reshape(self.devices, -1, *key_env.shape)
+        env_state = self._reset(key_envs)
+        params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
+                                             value=self.network.value_network.init(key_value))
+        training = TrainingState(
+            optimizer_state=self.optimizer.init(params), params=params,
+            normalizer_params=running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32"))),
+            env_steps=types.UInt64(hi=0, lo=0))
+        if restore_params is not None:
+            training = training.replace(normalizer_params=restore_params[0], params=training.params.replace(
+                policy=restore_params[1], value=restore_params[2]))
+        return LoopState(training=self._replicate(training), env_state=env_state, key=local_key)
+
+    def _replicate(self, tree):
+        return jax.device_put_replicated(tree, jax.local_devices()[:self.devices])
+
+    @staticmethod
+    def params(state: LoopState):
+        """(normaliser, policy, value) of device 0, as ppo.train returns them."""
+        t = _unreplicate(state.training)
+        return t.normalizer_params, t.params.policy, t.params.value
+
+    @staticmethod
+    def optimizer_state(state: LoopState):
+        """The optax state (clip, then Adam's count, mu and nu) of device 0."""
+        return _unreplicate(state.training).optimizer_state
+
+    @staticmethod
+    def env_steps(state: LoopState) -> int:
+        return int(_unreplicate(state.training).env_steps.to_numpy())
+
+    def to_bytes(self, state: LoopState) -> bytes:
+        """The whole LoopState as flax msgpack (no pickle): one copy of the
+        training state, the env states with their device axis, the key."""
+        host = {"training": _unreplicate(state.training), "env_state": state.env_state, "key": state.key}
+        return serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(host)))
+
+    def from_bytes(self, data: bytes, template: LoopState) -> LoopState:
+        """Inverse of ``to_bytes``; ``template`` (e.g. ``init(0)``) fixes the
+        structure, and every leaf's shape and dtype is checked against it.
+        Raises ValueError with a one-line message on any mismatch."""
+        try:
+            raw = serialization.msgpack_restore(data)
+        except Exception as err:  # msgpack raises several types for bad bytes
+            raise ValueError(f"not a readable trainer state ({type(err).__name__})") from None
+        if not isinstance(raw, dict) or set(raw) != {"training", "env_state", "key"}:
+            raise ValueError("not a trainer state (expected training, env_state and key)")
+        like = {"training": _unreplicate(template.training), "env_state": template.env_state, "key": template.key}
+        try:
+            host = serialization.from_state_dict(jax.device_get(like), raw)
+        except (ValueError, KeyError, TypeError, AttributeError) as err:
+            raise ValueError(f"the trainer state does not fit this run's settings ({err})") from None
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(host), jax.tree.leaves(like)):
+            if np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype:
+                raise ValueError(f"the trainer state's {jax.tree_util.keystr(path)} has shape {np.shape(a)}, "
+                                 f"this run needs {np.shape(b)}; it comes from different settings")
+        env_state = self._reshard(host["env_state"])
+        return LoopState(training=self._replicate(host["training"]), env_state=env_state,
+                         key=jnp.asarray(host["key"]))
+
+    def _reshard(self, env_state):
+        # One identity pass through pmap puts every leaf on the devices the
+        # way the training epoch's own outputs are, so the epoch's compiled
+        # program is reused rather than recompiled for a new input layout.
+        return jax.pmap(lambda x: x, axis_name=AXIS)(env_state)
+
+    # -- one epoch ----------------------------------------------------------------------
+
+    def epoch(self, state: LoopState) -> tuple[LoopState, dict[str, float]]:
+        """``training_steps_per_epoch`` PPO training steps. Donates ``state``."""
+        epoch_key, local_key = jax.random.split(state.key)
+        epoch_keys = jax.random.split(epoch_key, self.devices)
+        training, env_state, metrics = self._epoch(state.training, state.env_state, epoch_keys)
+        metrics = {k: float(np.mean(np.asarray(v))) for k, v in metrics.items()}
+        return LoopState(training=training, env_state=env_state, key=local_key), metrics
+
+    def _training_epoch(self, training: TrainingState, env_state: envs.State, key: jax.Array):
+        (training, env_state, _), metrics = jax.lax.scan(
+            self._training_step, (training, env_state, key), (), length=self.training_steps_per_epoch)
+        return training, env_state, jax.tree.map(jnp.mean, metrics)
+
+    def _training_step(self, carry, _):
+        training, env_state, key = carry
+        s = self.settings
+        key_sgd, key_unroll, new_key = jax.random.split(key, 3)
+        policy = self.make_policy((training.normalizer_params, training.params.policy, training.params.value))
+
+        def unroll(c, _):
+            current, k = c
+            k, next_k = jax.random.split(k)
+            nxt, data = acting.generate_unroll(self.env, current, policy, k, s.unroll_length,
+                                               extra_fields=("truncation", "episode_metrics", "episode_done"))
+            return (nxt, next_k), data
+
+        (env_state, _), data = jax.lax.scan(unroll, (env_state, key_unroll), (),
+                                            length=s.batch_size * s.num_minibatches // self.num_envs)
+        # (rollouts, T, envs, ...) -> (rollouts * envs, T, ...): one row per env unroll
+        data = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2), data)
+        data = jax.tree.map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), data)
+        normalizer = running_statistics.update(training.normalizer_params, data.observation, pmap_axis_name=AXIS)
+        (opt_state, params, _), metrics = jax.lax.scan(
+            functools.partial(self._sgd_pass, data=data, normalizer=normalizer),
+            (training.optimizer_state, training.params, key_sgd), (), length=s.num_updates_per_batch)
+        training = TrainingState(optimizer_state=opt_state, params=params, normalizer_params=normalizer,
+                                 env_steps=training.env_steps + s.env_steps_per_training_step)
+        return (training, env_state, new_key), metrics
+
+    def _sgd_pass(self, carry, _, data, normalizer):
+        opt_state, params, key = carry
+        key, key_perm, key_grad = jax.random.split(key, 3)
+        mbs = self.settings.num_minibatches
+        shuffled = jax.tree.map(lambda x: jax.random.permutation(key_perm, x).reshape((mbs, -1) + x.shape[1:]),
+                                data)
+        (opt_state, params, _), metrics = jax.lax.scan(
+            functools.partial(self._minibatch, normalizer=normalizer), (opt_state, params, key_grad), shuffled,
+            length=mbs)
+        return (opt_state, params, key), metrics
+
+    def _minibatch(self, carry, data, normalizer):
+        opt_state, params, key = carry
+        key, key_loss = jax.random.split(key)
+        (_, metrics), grads = self._loss_and_grad(params, normalizer, data, key_loss)
+        updates, opt_state = self.optimizer.update(grads, opt_state)
+        return (opt_state, optax.apply_updates(params, updates), key), metrics
+
+
+def _unreplicate(tree):
+    return jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0) if isinstance(x, jax.Array) else x, tree)
