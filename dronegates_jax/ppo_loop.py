@@ -117,6 +117,7 @@ class PPOLoop:
             vf_coefficient=s.vf_loss_coefficient)
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         self._reset = jax.pmap(env.reset, axis_name=AXIS)
+        self._identity = jax.pmap(lambda tree: tree, axis_name=AXIS)
         self._epoch = jax.pmap(self._training_epoch, axis_name=AXIS, donate_argnums=(0, 1))
 
     # -- the state ------------------------------------------------------------------
@@ -146,7 +147,9 @@ class PPOLoop:
         return LoopState(training=self._replicate(training), env_state=env_state, key=local_key)
 
     def _replicate(self, tree):
-        return jax.device_put_replicated(tree, jax.local_devices()[:self.devices])
+        """One copy per device, laid out as the epoch's own outputs are."""
+        stacked = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (self.devices, *np.shape(x))), tree)
+        return self._reshard(stacked)
 
     @staticmethod
     def params(state: LoopState):
@@ -192,11 +195,12 @@ class PPOLoop:
         return LoopState(training=self._replicate(host["training"]), env_state=env_state,
                          key=jnp.asarray(host["key"]))
 
-    def _reshard(self, env_state):
+    def _reshard(self, tree):
         # One identity pass through pmap puts every leaf on the devices the
-        # way the training epoch's own outputs are, so the epoch's compiled
-        # program is reused rather than recompiled for a new input layout.
-        return jax.pmap(lambda x: x, axis_name=AXIS)(env_state)
+        # way the training epoch's own outputs are (device_put_replicated's
+        # layout differs), so the first epoch's program serves every epoch
+        # instead of the second being traced and compiled again.
+        return self._identity(tree)
 
     # -- one epoch ----------------------------------------------------------------------
 
