@@ -80,7 +80,8 @@ def main(argv=None) -> int:
         fail(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} available")
     devices = jax.local_devices()[:args.devices]
 
-    from dronegates_jax.training import RunError, enable_compile_cache, load_run
+    from dronegates_jax.run_folder import RunError, load_run
+    from dronegates_jax.training import enable_compile_cache
 
     enable_compile_cache(args.cache)
 

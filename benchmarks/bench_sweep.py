@@ -66,7 +66,7 @@ def main(argv=None) -> None:
     import numpy as np
 
     from dronegates_jax import evaluation
-    from dronegates_jax.training import load_run
+    from dronegates_jax.run_folder import load_run
 
     r = load_run(run)
     params = r.env_params.replace(drone_speed_mult=1.0, gate_speed_mult=1.0)

@@ -79,7 +79,8 @@ def main(argv=None) -> None:
     import jax
 
     from dronegates_jax import evaluation
-    from dronegates_jax.training import FAST, load_run
+    from dronegates_jax.run_folder import load_run
+    from dronegates_jax.training import FAST
 
     work = Path(tempfile.mkdtemp(prefix="vs_sb3-"))
     env_kwargs = dict(FAST["env"])

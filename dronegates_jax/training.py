@@ -1,17 +1,12 @@
-"""PPO training on the course: presets, the network, a run folder, checkpoints and ``load_run``.
+"""PPO training on the course: presets, the trainer, resuming a run.
 
-A run folder (what ``train`` writes) holds:
-  config.json        everything needed to rebuild the env and the network
-  policy.msgpack     (normaliser, policy, value) parameters, flax msgpack; rewritten
-                     atomically after every epoch, so an interrupted run is loadable
-  trainer_state.msgpack  the whole PPO state after the last epoch (optimiser moments,
-                     parameters, normaliser, env steps, the envs mid-episode, the key),
-                     so ``train.py --resume`` continues exactly where the run stopped
-  snapshots/         policy.msgpack at a few intermediate steps (Figure 7)
-  metrics.csv        env steps, wall time, episode reward / length / success, steps/s
-  summary.json       final evaluation on fresh episodes at nominal speeds, timings
-  training_curve.png Figure 5's style: reward and length, rolling mean +- std
-Nothing is pickled: loading reads JSON and msgpack only.
+``train`` writes a run folder (layout in run_folder.py): config.json first,
+then after every epoch policy.msgpack, trainer_state.msgpack, a snapshot when
+one is due and a metrics.csv row from fresh probe episodes, each written
+atomically, so an interrupted run is loadable and resumable; at the end
+summary.json (fresh evaluation episodes) and training_curve.png (Figure 5's
+style). The PPO loop itself is ppo_loop.py (Brax's pieces); the networks are
+networks.py. ``load_run`` and the run-folder helpers are re-exported here.
 """
 
 from __future__ import annotations
@@ -24,22 +19,15 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from dronegates_jax import env as core
-from dronegates_jax.cli import quiet_stdout
-from dronegates_jax.io import atomic_write_bytes, read_float_csv, read_json, write_json
+from dronegates_jax.io import atomic_write_bytes, read_float_csv, write_json
 from dronegates_jax.params import OBS_MODES, EnvParams
+from dronegates_jax.networks import make_apply_fn, network_factory
+from dronegates_jax.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SNAPSHOT_DIR, SUMMARY_FILE,
+                                       TRAINER_FILE, RunError, env_params_to_json, load_run, params_to_bytes)
 
-with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
-    from brax.training.acme import running_statistics, specs
-    from brax.training.agents.ppo import networks as ppo_networks
-
-CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
-TRAINER_FILE = "trainer_state.msgpack"
-SNAPSHOT_DIR = "snapshots"
 PROBE_EPISODES = 128  # fresh evaluation episodes at every epoch boundary (and the final chunk size)
 
 # --- presets -------------------------------------------------------------------
@@ -75,7 +63,6 @@ FAST = dict(
     env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.99),
 )
 PRESETS = {"paper": PAPER, "fast": FAST}
-ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
 
 
 class ConfigError(ValueError):
@@ -147,67 +134,6 @@ class TrainConfig:
         return p
 
 
-# --- the network -----------------------------------------------------------------
-
-
-def network_factory(spec: dict[str, Any]) -> Callable:
-    """Brax ``network_factory`` for a resolved preset: hidden sizes, activation,
-    action distribution, initialisation and the initial forward bias."""
-    kw = dict(policy_hidden_layer_sizes=tuple(spec["hidden"]), value_hidden_layer_sizes=tuple(spec["hidden"]),
-              activation=ACTIVATIONS[spec["activation"]], distribution_type=spec["distribution"])
-    if spec["distribution"] == "normal":
-        kw.update(noise_std_type="log", init_noise_std=1.0)
-    if spec["init"] == "sb3":
-        ortho = jax.nn.initializers.orthogonal
-        kw.update(policy_network_kernel_init_fn=ortho, policy_network_kernel_init_kwargs={"scale": math.sqrt(2)},
-                  value_network_kernel_init_fn=ortho, value_network_kernel_init_kwargs={"scale": math.sqrt(2)},
-                  mean_kernel_init_fn=ortho, mean_kernel_init_kwargs={"scale": 0.01})
-    bias = float(spec.get("forward_bias", 0.0))
-
-    def make(observation_size, action_size, preprocess_observations_fn=None, **extra):
-        if preprocess_observations_fn is not None:
-            extra["preprocess_observations_fn"] = preprocess_observations_fn
-        nets = ppo_networks.make_ppo_networks(observation_size, action_size, **kw, **extra)
-        if not bias:
-            return nets
-        policy = nets.policy_network
-        base_init = policy.init
-
-        def init(key):
-            # The mean of the x action starts at `bias` (pre-squash) instead of
-            # ~0: a zero-mean start drifts into walls before it ever meets a
-            # gate (0.3 % of random episodes pass one; 5 % with this bias).
-            params = base_init(key)
-            head = sorted(params["params"])[-1]
-            params["params"][head]["bias"] = params["params"][head]["bias"].at[0].add(bias)
-            return params
-
-        return dataclasses.replace(nets, policy_network=dataclasses.replace(policy, init=init))
-
-    return make
-
-
-def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
-    """Deterministic, jittable apply(params, obs (..., OBS_SIZE)) -> action in [-1, 1].
-    Parameters are an argument, so one compile serves every checkpoint."""
-    preprocess = running_statistics.normalize if spec["normalize_observations"] else None
-    nets = network_factory(spec)(core.OBS_SIZE, 3, preprocess_observations_fn=preprocess)
-    make_inference = ppo_networks.make_inference_fn(nets)
-    key = jax.random.PRNGKey(0)  # unused by a deterministic policy
-
-    def apply(params, obs: jax.Array) -> jax.Array:
-        action, _ = make_inference(params, deterministic=True)(jnp.asarray(obs, jnp.float32), key)
-        return jnp.clip(action, -1.0, 1.0)
-
-    return apply
-
-
-def make_policy_fn(spec: dict[str, Any], params) -> Callable[[jax.Array], jax.Array]:
-    """Deterministic, jittable policy obs (..., OBS_SIZE) -> action (..., 3) in [-1, 1]."""
-    apply = make_apply_fn(spec)
-    return functools.partial(apply, params)
-
-
 def evaluate_params(evaluator, params, env_params: EnvParams, key: jax.Array, num_episodes: int) -> dict:
     """``summarize`` over ``num_episodes`` fresh episodes, run as chunks of the
     evaluator's batch (rounded up to whole chunks), each chunk with its own key."""
@@ -234,136 +160,6 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
         return rollout(functools.partial(apply, params), env_params, key, num_episodes, horizon, pred_error=False)
 
     return run
-
-
-# --- parameters on disk ------------------------------------------------------------
-
-
-def params_template(spec: dict[str, Any], seed: int = 0):
-    """(normaliser state, policy params, value params) with the right shapes."""
-    nets = network_factory(spec)(core.OBS_SIZE, 3)
-    k1, k2 = jax.random.split(jax.random.PRNGKey(seed))
-    norm = running_statistics.init_state(specs.Array((core.OBS_SIZE,), jnp.dtype("float32")))
-    return norm, nets.policy_network.init(k1), nets.value_network.init(k2)
-
-
-def params_to_bytes(params) -> bytes:
-    return serialization.msgpack_serialize(serialization.to_state_dict(
-        {"normalizer": params[0], "policy": params[1], "value": params[2]}))
-
-
-def params_from_bytes(data: bytes, spec: dict[str, Any], where: str = "parameters"):
-    """Parameters from msgpack bytes, checked leaf by leaf against the shapes
-    the config implies; raises RunError with a one-line message."""
-    try:
-        raw = serialization.msgpack_restore(data)
-    except Exception as err:  # msgpack raises several types for bad bytes
-        raise RunError(f"{where} is not a readable msgpack parameter file ({type(err).__name__}); "
-                       "re-run train.py or point --run at a complete run") from None
-    if not isinstance(raw, dict) or set(raw) != {"normalizer", "policy", "value"}:
-        raise RunError(f"{where} does not hold (normalizer, policy, value) parameters; re-run train.py")
-    template = params_template(spec)
-    t_state = serialization.to_state_dict({"normalizer": template[0], "policy": template[1], "value": template[2]})
-    t_flat = _flatten(t_state)
-    r_flat = _flatten(raw)
-    if set(t_flat) != set(r_flat):
-        missing = sorted(set(t_flat) - set(r_flat))[:3]
-        raise RunError(f"{where} does not match config.json's network (missing {missing}); "
-                       "the config and parameters come from different runs")
-    for k, v in t_flat.items():
-        if np.shape(r_flat[k]) != np.shape(v):
-            raise RunError(f"{where}: {k} has shape {np.shape(r_flat[k])} but config.json's network needs "
-                           f"{np.shape(v)}; the config and parameters come from different runs")
-    state = serialization.from_state_dict({"normalizer": template[0], "policy": template[1],
-                                           "value": template[2]}, raw)
-    return state["normalizer"], state["policy"], state["value"]
-
-
-def _flatten(tree, prefix=""):
-    out = {}
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            out.update(_flatten(v, f"{prefix}/{k}"))
-    else:
-        out[prefix] = tree
-    return out
-
-
-# --- runs ----------------------------------------------------------------------------
-
-
-class RunError(ValueError):
-    """A run folder that cannot be loaded, with a one-line message saying why."""
-
-
-def env_params_to_json(params: EnvParams) -> dict[str, Any]:
-    out = {}
-    for f in dataclasses.fields(params):
-        v = getattr(params, f.name)
-        out[f.name] = v if isinstance(v, str) else np.asarray(v).tolist()
-    return out
-
-
-def env_params_from_json(d: dict[str, Any]) -> EnvParams:
-    names = {f.name for f in dataclasses.fields(EnvParams)}
-    unknown = set(d) - names
-    if unknown:
-        raise RunError(f"config.json has unknown env parameters {sorted(unknown)}; it comes from another version")
-    kw = {k: (v if k == "obs_mode" else np.asarray(v, np.float32)) for k, v in d.items()}
-    return EnvParams(**kw)
-
-
-@dataclasses.dataclass(frozen=True)
-class Run:
-    """A trained run loaded from its folder."""
-
-    path: Path
-    config: dict[str, Any]
-    env_params: EnvParams
-    params: Any
-    policy: Callable[[jax.Array], jax.Array]
-    summary: dict[str, Any] | None
-
-    def snapshots(self) -> list[tuple[int, Callable[[jax.Array], jax.Array]]]:
-        """(env step, policy) of every intermediate snapshot, in order of steps."""
-        out = []
-        spec = self.config["spec"]
-        for f in sorted((self.path / SNAPSHOT_DIR).glob("step_*.msgpack")):
-            params = params_from_bytes(f.read_bytes(), spec, where=str(f))
-            out.append((int(f.stem.split("_")[1]), make_policy_fn(spec, params)))
-        return out
-
-
-def load_run(path: str | Path) -> Run:
-    """Loads what train.py wrote. ``run.policy(obs)`` is jittable and
-    deterministic, for a single observation (OBS_SIZE,) or a batch (N, OBS_SIZE);
-    ``run.env_params`` is the EnvParams it was trained with."""
-    path = Path(path)
-    if not path.is_dir():
-        raise RunError(f"run folder {path} does not exist; train one with train.py or pass --run")
-    cfg_file, pol_file = path / CONFIG_FILE, path / POLICY_FILE
-    if not cfg_file.is_file():
-        raise RunError(f"{cfg_file} is missing; {path} is not a complete run folder")
-    if not pol_file.is_file():
-        raise RunError(f"{pol_file} is missing; the run was interrupted before its first checkpoint")
-    try:
-        config = read_json(cfg_file)
-        spec, env_json = config["spec"], config["env_params"]
-    except (ValueError, KeyError, TypeError) as err:
-        raise RunError(f"{cfg_file} is not a valid run config ({err}); re-run train.py") from None
-    try:
-        env_params = env_params_from_json(env_json).validate()
-    except ValueError as err:
-        raise RunError(f"{cfg_file}: {err}") from None
-    params = params_from_bytes(pol_file.read_bytes(), spec, where=str(pol_file))
-    summary = None
-    if (path / SUMMARY_FILE).is_file():
-        try:
-            summary = read_json(path / SUMMARY_FILE)
-        except ValueError:
-            summary = None
-    return Run(path=path, config=config, env_params=env_params, params=params,
-               policy=make_policy_fn(spec, params), summary=summary)
 
 
 # --- compilation cache and timing -------------------------------------------------------

@@ -16,7 +16,8 @@ import dronegates_jax as dg
 from dronegates_jax import evaluation
 from dronegates_jax.io import write_json
 from dronegates_jax.scripted import steer_to_prediction
-from dronegates_jax.training import TrainConfig, env_params_to_json, params_template, params_to_bytes
+from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
+from dronegates_jax.training import TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

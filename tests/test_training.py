@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax.training import (PROBE_EPISODES, ConfigError, RunError, TrainConfig, evaluate_params,
-                                     load_run, make_evaluator, make_policy_fn, train)
+from dronegates_jax.networks import make_policy_fn
+from dronegates_jax.run_folder import RunError, load_run, params_template
+from dronegates_jax.training import (PROBE_EPISODES, ConfigError, TrainConfig, evaluate_params, make_evaluator,
+                                     train)
 from dronegates_jax.evaluation import summarize
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,8 +35,6 @@ def test_reduced_run_learns(trained):
     s = result.summary
     # An untrained policy passes no gate in 99 % of episodes and never finishes.
     untrained = make_evaluator(result.spec, 512, 200)
-    from dronegates_jax.training import params_template
-
     base = summarize(untrained(params_template(result.spec), result.env_params, jax.random.PRNGKey(1)))
     assert base["success_rate"] <= 0.01
     assert s["success_rate"] >= 0.25, s  # measured 0.56 for this setting and seed

@@ -1,0 +1,84 @@
+"""The PPO networks for a resolved preset: Brax's ``make_ppo_networks`` with the
+preset's sizes, activation, distribution, initialisation and initial forward
+bias, and the deterministic policy a run's parameters give.
+
+Parameters are (normaliser state, policy params, value params), Brax's layout;
+observations are (..., OBS_SIZE) float32, actions (..., 3) in [-1, 1].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from dronegates_jax import env as core
+from dronegates_jax.cli import quiet_stdout
+
+with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
+    from brax.training.acme import running_statistics
+    from brax.training.agents.ppo import networks as ppo_networks
+
+ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
+
+
+def network_factory(spec: dict[str, Any]) -> Callable:
+    """Brax ``network_factory`` for a resolved preset: hidden sizes, activation,
+    action distribution, initialisation and the initial forward bias."""
+    kw = dict(policy_hidden_layer_sizes=tuple(spec["hidden"]), value_hidden_layer_sizes=tuple(spec["hidden"]),
+              activation=ACTIVATIONS[spec["activation"]], distribution_type=spec["distribution"])
+    if spec["distribution"] == "normal":
+        kw.update(noise_std_type="log", init_noise_std=1.0)
+    if spec["init"] == "sb3":
+        ortho = jax.nn.initializers.orthogonal
+        kw.update(policy_network_kernel_init_fn=ortho, policy_network_kernel_init_kwargs={"scale": math.sqrt(2)},
+                  value_network_kernel_init_fn=ortho, value_network_kernel_init_kwargs={"scale": math.sqrt(2)},
+                  mean_kernel_init_fn=ortho, mean_kernel_init_kwargs={"scale": 0.01})
+    bias = float(spec.get("forward_bias", 0.0))
+
+    def make(observation_size, action_size, preprocess_observations_fn=None, **extra):
+        if preprocess_observations_fn is not None:
+            extra["preprocess_observations_fn"] = preprocess_observations_fn
+        nets = ppo_networks.make_ppo_networks(observation_size, action_size, **kw, **extra)
+        if not bias:
+            return nets
+        policy = nets.policy_network
+        base_init = policy.init
+
+        def init(key):
+            # The mean of the x action starts at `bias` (pre-squash) instead of
+            # ~0: a zero-mean start drifts into walls before it ever meets a
+            # gate (0.3 % of random episodes pass one; 5 % with this bias).
+            params = base_init(key)
+            head = sorted(params["params"])[-1]
+            params["params"][head]["bias"] = params["params"][head]["bias"].at[0].add(bias)
+            return params
+
+        return dataclasses.replace(nets, policy_network=dataclasses.replace(policy, init=init))
+
+    return make
+
+
+def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
+    """Deterministic, jittable apply(params, obs (..., OBS_SIZE)) -> action in [-1, 1].
+    Parameters are an argument, so one compile serves every checkpoint."""
+    preprocess = running_statistics.normalize if spec["normalize_observations"] else None
+    nets = network_factory(spec)(core.OBS_SIZE, 3, preprocess_observations_fn=preprocess)
+    make_inference = ppo_networks.make_inference_fn(nets)
+    key = jax.random.PRNGKey(0)  # unused by a deterministic policy
+
+    def apply(params, obs: jax.Array) -> jax.Array:
+        action, _ = make_inference(params, deterministic=True)(jnp.asarray(obs, jnp.float32), key)
+        return jnp.clip(action, -1.0, 1.0)
+
+    return apply
+
+
+def make_policy_fn(spec: dict[str, Any], params) -> Callable[[jax.Array], jax.Array]:
+    """Deterministic, jittable policy obs (..., OBS_SIZE) -> action (..., 3) in [-1, 1]."""
+    apply = make_apply_fn(spec)
+    return functools.partial(apply, params)
