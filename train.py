@@ -68,7 +68,15 @@ def main(argv=None) -> int:
         if out.exists() and any(out.iterdir()):
             fail(f"--out {out} already holds files; choose a new folder, or --resume it")
     writable_dir(out)
-    prepare_jax_env(devices=args.devices)
+    devices = args.devices
+    if args.resume:  # the run's own device count (a resume keeps every setting of the run)
+        import json
+
+        try:
+            devices = int(json.loads((out / "config.json").read_text())["train"]["devices"])
+        except (ValueError, KeyError, TypeError):
+            pass  # resume_point reports an unusable config below
+    prepare_jax_env(devices=devices)
 
     import dataclasses
 

@@ -122,10 +122,11 @@ class PPOLoop:
 
     # -- the state ------------------------------------------------------------------
 
-    def init(self, seed: int, restore_params: Any = None) -> LoopState:
+    def init(self, seed: int, restore_params: Any = None, env_steps: int = 0) -> LoopState:
         """The first LoopState for ``seed`` (Brax's key splits); ``restore_params``
         (normaliser, policy, value) replaces the initial parameters as Brax's
-        ``restore_params`` does (the optimiser starts fresh)."""
+        ``restore_params`` does (the optimiser starts fresh), and the env-step
+        count starts at ``env_steps`` (it does not enter the PPO maths)."""
         key = jax.random.PRNGKey(seed)
         global_key, local_key = jax.random.split(key)
         local_key = jax.random.fold_in(local_key, jax.process_index())
@@ -140,7 +141,7 @@ class PPOLoop:
         training = TrainingState(
             optimizer_state=self.optimizer.init(params), params=params,
             normalizer_params=running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32"))),
-            env_steps=types.UInt64(hi=0, lo=0))
+            env_steps=types.UInt64(hi=env_steps >> 32, lo=env_steps & 0xFFFFFFFF))
         if restore_params is not None:
             training = training.replace(normalizer_params=restore_params[0], params=training.params.replace(
                 policy=restore_params[1], value=restore_params[2]))
@@ -187,7 +188,7 @@ class PPOLoop:
             host = serialization.from_state_dict(jax.device_get(like), raw)
         except (ValueError, KeyError, TypeError, AttributeError) as err:
             raise ValueError(f"the trainer state does not fit this run's settings ({err})") from None
-        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(host), jax.tree.leaves(like)):
+        for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(host), jax.tree.leaves(like), strict=True):
             if np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype:
                 raise ValueError(f"the trainer state's {jax.tree_util.keystr(path)} has shape {np.shape(a)}, "
                                  f"this run needs {np.shape(b)}; it comes from different settings")

@@ -129,8 +129,13 @@ class TrainConfig:
                 raise ConfigError(f"--num-envs {n} cannot be split into the {self.preset} preset's {mb} "
                                   f"minibatches; use a multiple of {mb}")
             p["batch_size"] = n // mb
-        if (p["batch_size"] * p["num_minibatches"]) % n or (n // self.devices) % 1:
+        if (p["batch_size"] * p["num_minibatches"]) % n:
             raise ConfigError(f"--num-envs {n} does not split into Brax's batches")
+        rows_per_device = (n // self.devices) * (p["batch_size"] * p["num_minibatches"] // n)
+        if rows_per_device % p["num_minibatches"]:
+            raise ConfigError(f"--num-envs {n} on {self.devices} devices gives {n // self.devices} envs per device, "
+                              f"which do not split into {p['num_minibatches']} minibatches; use a multiple of "
+                              f"{p['num_minibatches'] * self.devices}")
         return p
 
 
@@ -273,17 +278,31 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     env = DroneGatesEnv(env_params)
     epochs, per_epoch = plan_epochs(config, spec)
     per_step = spec["batch_size"] * spec["unroll_length"] * spec["num_minibatches"]
-    if resume and resume.steps_per_epoch and config.timesteps % (resume.steps_per_epoch * per_step) == 0:
-        # whole epochs of the run being continued: keep its epoch length, so the
-        # continuation runs the same program an uninterrupted run would have
+    if (resume and resume.steps_per_epoch and config.timesteps % (resume.steps_per_epoch * per_step) == 0
+            and config.timesteps // (resume.steps_per_epoch * per_step) <= config.num_epochs):
+        # the rest of the run's plan (whole epochs of it): keep its epoch length,
+        # so the continuation runs the program an uninterrupted run would have
         per_epoch = resume.steps_per_epoch
         epochs = config.timesteps // (per_epoch * per_step)
     planned = epochs * per_epoch * per_step
     start = resume.env_steps if resume else 0
     total = start + planned
     continuations = list(resume.config.get("continuations", [])) if resume else []
+    # The loop and its first state come before anything is written, so a
+    # trainer state that does not fit leaves the run folder as it was.
+    loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
+                   network_factory(spec), config.num_envs, config.devices, per_epoch)
+    init_seed = config.seed
+    if resume and resume.trainer_state:
+        try:
+            loop_state = loop.from_bytes(resume.trainer_state, loop.init(config.seed))
+        except ValueError as err:
+            raise RunError(f"{out / TRAINER_FILE}: {err}") from None
+    else:  # a fresh run, or a run from before trainer_state.msgpack: parameters only
+        init_seed = config.seed + 1000 * len(continuations)  # new envs and keys for a continuation
+        loop_state = loop.init(init_seed, restore_params=resume.params if resume else None, env_steps=start)
     if resume:
-        continuations.append({"from_env_steps": start, "added_env_steps": planned, "seed": config.seed,
+        continuations.append({"from_env_steps": start, "added_env_steps": planned, "seed": init_seed,
                               "optimizer_state": "restored" if resume.trainer_state else
                               f"reinitialised (no {TRAINER_FILE} in the run)"})
     write_json(out / CONFIG_FILE, {
@@ -310,17 +329,11 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     probe = make_evaluator(spec, PROBE_EPISODES, horizon)
     probe_key = jax.random.PRNGKey(20_000 + config.seed)
 
-    loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
-                   network_factory(spec), config.num_envs, config.devices, per_epoch)
-
-    offset = {"steps": 0}  # env steps the loop's own count lacks (a parameters-only resume)
-
     def checkpoint(loop_state):
-        step = offset["steps"] + loop.env_steps(loop_state)
+        step = loop.env_steps(loop_state)
         params = loop.params(loop_state)
         data = params_to_bytes(params)
         atomic_write_bytes(out / POLICY_FILE, data)
-        atomic_write_bytes(out / TRAINER_FILE, loop.to_bytes(loop_state))
         state["checkpoint_step"] = step
         while state["snap_steps"] and step >= state["snap_steps"][0]:
             state["snap_steps"].pop(0)
@@ -334,6 +347,8 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
                "steps_per_s": round((step - start) / wall, 1)}
         rows.append(row)
         _write_metrics(out / METRICS_FILE, rows)
+        # last: a resume starts from this state, so every step it counts has its metrics row
+        atomic_write_bytes(out / TRAINER_FILE, loop.to_bytes(loop_state))
         if writer is not None:
             for name in ("episode_reward", "episode_length", "success_rate", "gates_passed", "steps_per_s"):
                 writer.add_scalar(f"eval/{name}", row[name], step)
@@ -343,15 +358,6 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
 
     interrupted = False
     try:
-        if resume and resume.trainer_state:
-            try:
-                loop_state = loop.from_bytes(resume.trainer_state, loop.init(config.seed))
-            except ValueError as err:
-                raise RunError(f"{out / TRAINER_FILE}: {err}") from None
-        else:  # a fresh run, or a run from before trainer_state.msgpack: parameters only
-            loop_state = loop.init(config.seed + 1000 * len(continuations),
-                                   restore_params=resume.params if resume else None)
-            offset["steps"] = start
         for _ in range(epochs):
             loop_state, _ = loop.epoch(loop_state)
             checkpoint(loop_state)

@@ -163,6 +163,24 @@ def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
     first_new = [r for r in rows if int(r.split(",")[0]) > point.env_steps][0]
     assert float(first_new.split(",")[6]) >= 0.2  # success_rate column
     load_run(copy)
+    # the trainer state it wrote counts every step of the run, so a further resume starts at its end
+    _, again = resume_point(copy)
+    assert again.trainer_state is not None and again.env_steps == s["env_steps"] and len(again.rows) == len(rows)
+
+
+def test_a_trainer_state_that_does_not_fit_leaves_the_run_as_it_was(trained, tmp_path):
+    import shutil
+
+    from dronegates_jax.training import resume_point
+
+    out, _ = trained
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    config, point = resume_point(copy)
+    before = {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()}
+    with pytest.raises(RunError, match="has shape"):  # 256 envs saved, 512 asked for
+        train(dataclasses.replace(config, num_envs=512, timesteps=20_000), copy, compile_cache="off", resume=point)
+    assert {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()} == before
 
 
 @pytest.mark.parametrize("change,needle", [
@@ -172,6 +190,7 @@ def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
     (dict(obs_mode="kalman"), "--obs-mode 'kalman' is unknown"),
     (dict(preset="slow"), "--preset 'slow' is unknown"),
     (dict(num_envs=1000, preset="paper"), "power of two"),
+    (dict(num_envs=24, devices=2), "envs per device"),
 ])
 def test_config_errors(change, needle):
     with pytest.raises(ConfigError, match=needle):
