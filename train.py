@@ -70,10 +70,10 @@ def main(argv=None) -> int:
     writable_dir(out)
     devices = args.devices
     if args.resume:  # the run's own device count (a resume keeps every setting of the run)
-        import json
+        from dronegates_jax.io import read_json
 
         try:
-            devices = int(json.loads((out / "config.json").read_text())["train"]["devices"])
+            devices = int(read_json(out / "config.json")["train"]["devices"])
         except (ValueError, KeyError, TypeError):
             pass  # resume_point reports an unusable config below
     prepare_jax_env(devices=devices)

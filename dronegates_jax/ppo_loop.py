@@ -117,7 +117,11 @@ class PPOLoop:
             vf_coefficient=s.vf_loss_coefficient)
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         self._reset = jax.pmap(env.reset, axis_name=AXIS)
-        self._identity = jax.pmap(lambda tree: tree, axis_name=AXIS)
+        # One identity pass through pmap lays every leaf out on the devices as
+        # the epoch's own outputs are (device_put_replicated's layout differs),
+        # so the first epoch's program serves every epoch instead of the second
+        # being traced and compiled again.
+        self._reshard = jax.pmap(lambda tree: tree, axis_name=AXIS)
         self._epoch = jax.pmap(self._training_epoch, axis_name=AXIS, donate_argnums=(0, 1))
 
     # -- the state ------------------------------------------------------------------
@@ -195,13 +199,6 @@ class PPOLoop:
         env_state = self._reshard(host["env_state"])
         return LoopState(training=self._replicate(host["training"]), env_state=env_state,
                          key=jnp.asarray(host["key"]))
-
-    def _reshard(self, tree):
-        # One identity pass through pmap puts every leaf on the devices the
-        # way the training epoch's own outputs are (device_put_replicated's
-        # layout differs), so the first epoch's program serves every epoch
-        # instead of the second being traced and compiled again.
-        return self._identity(tree)
 
     # -- one epoch ----------------------------------------------------------------------
 

@@ -25,6 +25,7 @@ from flax import serialization
 from dronegates_jax.io import atomic_write_bytes, read_float_csv, write_json
 from dronegates_jax.params import OBS_MODES, EnvParams
 from dronegates_jax.networks import make_apply_fn, network_factory
+from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
 from dronegates_jax.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SNAPSHOT_DIR, SUMMARY_FILE,
                                        TRAINER_FILE, RunError, env_params_to_json, load_run, params_to_bytes)
 
@@ -228,7 +229,7 @@ def plan_epochs(config: TrainConfig, spec: dict[str, Any]) -> tuple[int, int]:
     number of training steps in each epoch; the epoch count is the one nearest
     ``config.num_epochs`` whose overshoot stays within 2 % (plus one training
     step), else the one that overshoots least."""
-    per_step = spec["batch_size"] * spec["unroll_length"] * spec["num_minibatches"]
+    per_step = PPOSettings.from_spec(spec).env_steps_per_training_step
 
     def per_epoch(epochs):
         return math.ceil(config.timesteps / (epochs * per_step))
@@ -263,7 +264,6 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     summary.json records the interruption, and the KeyboardInterrupt is
     re-raised."""
     from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
-    from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
 
     t_start = time.perf_counter()
     spec = config.resolved()
@@ -276,8 +276,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     timer = CompileTimer()
     env_params = _env_params(config, spec)
     env = DroneGatesEnv(env_params)
+    settings = PPOSettings.from_spec(spec)
     epochs, per_epoch = plan_epochs(config, spec)
-    per_step = spec["batch_size"] * spec["unroll_length"] * spec["num_minibatches"]
+    per_step = settings.env_steps_per_training_step
     if (resume and resume.steps_per_epoch and config.timesteps % (resume.steps_per_epoch * per_step) == 0
             and config.timesteps // (resume.steps_per_epoch * per_step) <= config.num_epochs):
         # the rest of the run's plan (whole epochs of it): keep its epoch length,
@@ -290,8 +291,8 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     continuations = list(resume.config.get("continuations", [])) if resume else []
     # The loop and its first state come before anything is written, so a
     # trainer state that does not fit leaves the run folder as it was.
-    loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
-                   network_factory(spec), config.num_envs, config.devices, per_epoch)
+    loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, network_factory(spec),
+                   config.num_envs, config.devices, per_epoch)
     init_seed = config.seed
     if resume and resume.trainer_state:
         try:
