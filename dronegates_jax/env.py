@@ -19,7 +19,7 @@ from dronegates_jax import imm, trajectory
 from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
 from dronegates_jax.params import EnvParams
 
-OBS_SIZE = 18
+OBS_SIZE = 19
 """Length of the observation vector, the same in every observation mode."""
 
 OUTCOMES = ("running", "success", "boundary", "missed_gate", "timeout", "infeasible")
@@ -133,6 +133,17 @@ def _crossing_prediction(state: EnvState, params: EnvParams):
     return pred, truth, k
 
 
+def lateral_shortfall(offset: jax.Array, params: EnvParams) -> jax.Array:
+    """How far (m) the drone would miss the ring flying at full speed on every
+    axis: the lateral gap to ``offset`` (3,) m (crossing point - drone) minus
+    the ring's radius and the lateral distance full lateral speed covers before
+    full x speed reaches the gate's plane; 0 when the gate can be lined up
+    without slowing down."""
+    v = params.v_max  # the ratio of lateral to x speed, whatever the speed multiplier
+    reach = jnp.maximum(offset[0], 0.0) * jnp.minimum(v[1], v[2]) / v[0]
+    return jnp.maximum(jnp.linalg.norm(offset[1:]) - params.gate_radius - reach, 0.0)
+
+
 def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Array) -> jax.Array:
     """Eq. 16 plus progress, scaled to O(1), shape (OBS_SIZE,):
 
@@ -142,8 +153,10 @@ def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Arra
     / nominal gate speed; [10:12] predicted gate centre (y, z) at the crossing
     time, mapped like positions; [12:15] predicted crossing point minus drone
     position / box; [15] horizon / max_horizon; [16] gates passed / number of
-    gates; [17] steps / max_steps. After the last gate the "gate" is the point
-    straight ahead on x = end_x."""
+    gates; [17] steps / max_steps; [18] lateral shortfall (how far full speed
+    would miss the ring at the predicted crossing point, ``lateral_shortfall``)
+    / box y. After the last gate the "gate" is the point straight ahead on
+    x = end_x."""
     box = params.box_size
     scale = lambda p: 2.0 * p / box - 1.0  # noqa: E731
     target = _target(state, params, true=False)
@@ -161,6 +174,7 @@ def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Arra
         (k / params.max_horizon)[None],
         (state.gates_passed / params.num_gates)[None],
         (state.steps / params.max_steps)[None],
+        (lateral_shortfall(pred3 - state.pos, params) / box[1])[None],
     ]
     return jnp.concatenate([jnp.asarray(p, jnp.float32).reshape(-1) for p in parts])
 

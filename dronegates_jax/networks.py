@@ -1,6 +1,6 @@
 """The PPO networks for a resolved preset: Brax's ``make_ppo_networks`` with the
-preset's sizes, activation, distribution, initialisation and initial forward
-bias, and the deterministic policy a run's parameters give.
+preset's sizes, activation, distribution, initialisation, initial forward
+bias and aim prior, and the deterministic policy a run's parameters give.
 
 Parameters are (normaliser state, policy params, value params), Brax's layout;
 observations are (..., OBS_SIZE) float32, actions (..., 3) in [-1, 1].
@@ -23,12 +23,14 @@ with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
     from brax.training.acme import running_statistics
     from brax.training.agents.ppo import networks as ppo_networks
 
+AIM_SLOTS = slice(13, 15)  # observation: (predicted crossing point - drone) in y, z, as 2 * m / box
 ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
 
 
 def network_factory(spec: dict[str, Any]) -> Callable:
     """Brax ``network_factory`` for a resolved preset: hidden sizes, activation,
-    action distribution, initialisation and the initial forward bias."""
+    action distribution, initialisation, the initial forward bias and the aim
+    prior (``aim_gain``, pre-squash action per unit of observation[13:15]; 0 = off)."""
     kw = dict(policy_hidden_layer_sizes=tuple(spec["hidden"]), value_hidden_layer_sizes=tuple(spec["hidden"]),
               activation=ACTIVATIONS[spec["activation"]], distribution_type=spec["distribution"])
     if spec["distribution"] == "normal":
@@ -39,11 +41,26 @@ def network_factory(spec: dict[str, Any]) -> Callable:
                   value_network_kernel_init_fn=ortho, value_network_kernel_init_kwargs={"scale": math.sqrt(2)},
                   mean_kernel_init_fn=ortho, mean_kernel_init_kwargs={"scale": 0.01})
     bias = float(spec.get("forward_bias", 0.0))
+    aim = float(spec.get("aim_gain", 0.0))
 
     def make(observation_size, action_size, preprocess_observations_fn=None, **extra):
         if preprocess_observations_fn is not None:
             extra["preprocess_observations_fn"] = preprocess_observations_fn
         nets = ppo_networks.make_ppo_networks(observation_size, action_size, **kw, **extra)
+        if aim:
+            policy = nets.policy_network
+            base_apply = policy.apply
+
+            def apply(processor_params, policy_params, obs):
+                # A residual policy: the lateral (y, z) means, before the
+                # squash, are aim * (the predicted crossing point - drone,
+                # observation[13:15], raw, not normalised) plus what the network
+                # learns. Without it a seed may spend most of its 300k steps
+                # learning which way to steer (README, "Making the course learnable").
+                logits = base_apply(processor_params, policy_params, obs)
+                return logits.at[..., 1:3].add(aim * obs[..., AIM_SLOTS])
+
+            nets = dataclasses.replace(nets, policy_network=dataclasses.replace(policy, apply=apply))
         if not bias:
             return nets
         policy = nets.policy_network

@@ -75,10 +75,19 @@ class PPOSettings:
     num_minibatches: int
     num_updates_per_batch: int
     normalize_observations: bool
+    # Beyond ppo.train (which keeps the learning rate constant): "linear"
+    # anneals it to 0 over ``PPOLoop(anneal_env_steps=...)`` env steps, as
+    # CleanRL's PPO does; the optimiser's own step count drives it.
+    learning_rate_schedule: str = "constant"
 
     @classmethod
     def from_spec(cls, spec: dict[str, Any]) -> "PPOSettings":
-        return cls(**{f.name: spec[f.name] for f in dataclasses.fields(cls)})
+        return cls(**{f.name: spec[f.name] for f in dataclasses.fields(cls)
+                      if f.name in spec or f.default is dataclasses.MISSING})
+
+    @property
+    def gradient_steps_per_training_step(self) -> int:
+        return self.num_updates_per_batch * self.num_minibatches
 
     @property
     def env_steps_per_training_step(self) -> int:
@@ -92,14 +101,21 @@ class PPOLoop:
     ``epoch(state)`` runs ``training_steps_per_epoch`` training steps (one
     rollout of N x unroll_length x (batch_size * num_minibatches / N) steps and
     ``num_updates_per_batch`` passes of minibatch SGD each) and returns the next
-    LoopState and the epoch's mean loss metrics. One compile serves every epoch."""
+    LoopState and the epoch's mean loss metrics. One compile serves every epoch.
+    With ``settings.learning_rate_schedule == "linear"`` the learning rate falls
+    linearly from ``learning_rate`` to 0 at ``anneal_env_steps`` env steps (the
+    run's planned length; it stays 0 beyond)."""
 
     def __init__(self, env: envs.Env, settings: PPOSettings, network_factory: Callable, num_envs: int,
-                 devices: int, training_steps_per_epoch: int):
+                 devices: int, training_steps_per_epoch: int, anneal_env_steps: int | None = None):
         s = settings
         if (s.batch_size * s.num_minibatches) % num_envs or num_envs % devices:
             raise ValueError(f"{num_envs} envs do not split into {s.num_minibatches} minibatches of "
                              f"{s.batch_size} on {devices} devices")
+        if s.learning_rate_schedule not in ("constant", "linear"):
+            raise ValueError(f"learning_rate_schedule {s.learning_rate_schedule!r} is unknown; use constant or linear")
+        if s.learning_rate_schedule == "linear" and not anneal_env_steps:
+            raise ValueError("a linear learning-rate schedule needs anneal_env_steps (the run's planned env steps)")
         self.env, self.settings, self.num_envs, self.devices = env, s, num_envs, devices
         self.training_steps_per_epoch = int(training_steps_per_epoch)
         self.env_steps_per_epoch = self.training_steps_per_epoch * s.env_steps_per_training_step
@@ -107,7 +123,11 @@ class PPOLoop:
         normalize = running_statistics.normalize if s.normalize_observations else (lambda x, y: x)
         self.network = network_factory((self.obs_size,), env.action_size, preprocess_observations_fn=normalize)
         self.make_policy = ppo_networks.make_inference_fn(self.network)
-        adam = optax.adam(learning_rate=s.learning_rate)
+        lr = s.learning_rate
+        if s.learning_rate_schedule == "linear":
+            gradient_steps = -(-int(anneal_env_steps) // s.env_steps_per_training_step) * s.gradient_steps_per_training_step
+            lr = optax.linear_schedule(s.learning_rate, 0.0, gradient_steps)
+        adam = optax.adam(learning_rate=lr)
         self.optimizer = (optax.chain(optax.clip_by_global_norm(s.max_grad_norm), adam)
                           if s.max_grad_norm is not None else adam)
         loss_fn = functools.partial(

@@ -46,7 +46,8 @@ PAPER = dict(
     learning_rate=3e-4, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
     normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=10,
     rollout_transitions=2048, minibatch_transitions=64, reward_scaling=1.0, normalize_observations=False,
-    hidden=(64, 64), activation="tanh", distribution="normal", init="sb3", forward_bias=0.0,
+    learning_rate_schedule="constant",
+    hidden=(64, 64), activation="tanh", distribution="normal", init="sb3", forward_bias=0.0, aim_gain=0.0,
     env={},
 )
 # The default: what reached the highest success in 300k steps on this
@@ -54,13 +55,16 @@ PAPER = dict(
 # failure (-100, terminal, the elapsed-time fraction is in the observation),
 # potential-based lateral shaping (c = 2 per m, policy-invariant), the policy
 # starts with a forward-biased mean action (the course lies along +x), Brax's
-# running observation normalisation, and 8 minibatches of num_envs/8 envs x 5
-# steps, 5 passes at learning rate 6e-4. See README, "Making the course learnable".
+# running observation normalisation, 8 minibatches of num_envs/8 envs x 5
+# steps, 5 passes, the learning rate falling linearly from 1e-3 to 0 over the
+# run, and a residual policy around proportional steering at the predicted
+# crossing point (aim_gain, networks.py). See README, "Making the course learnable".
 FAST = dict(
-    learning_rate=6e-4, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
+    learning_rate=1e-3, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
     normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
     unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
-    hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.55,
+    learning_rate_schedule="linear",
+    hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.55, aim_gain=20.0,
     env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.99),
 )
 PRESETS = {"paper": PAPER, "fast": FAST}
@@ -291,8 +295,12 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     continuations = list(resume.config.get("continuations", [])) if resume else []
     # The loop and its first state come before anything is written, so a
     # trainer state that does not fit leaves the run folder as it was.
+    # A linear learning rate reaches 0 at the end of the plan: the run's total
+    # for a fresh run or a trainer-state resume (the optimiser's step count
+    # travels), the added steps for a parameters-only resume (a fresh count).
+    anneal = planned if resume and not resume.trainer_state else total
     loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, network_factory(spec),
-                   config.num_envs, config.devices, per_epoch)
+                   config.num_envs, config.devices, per_epoch, anneal_env_steps=anneal)
     init_seed = config.seed
     if resume and resume.trainer_state:
         try:

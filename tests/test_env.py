@@ -175,7 +175,7 @@ def test_observation_modes_differ_only_in_the_prediction():
         for t in range(5):
             obs, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
         outs[mode] = np.asarray(obs)
-    pred_slots = np.r_[10:15]
+    pred_slots = np.r_[10:15, 18]
     others = np.setdiff1d(np.arange(dg.OBS_SIZE), pred_slots)
     for mode in dg.OBS_MODES:
         np.testing.assert_allclose(outs[mode][others], outs["imm"][others], atol=1e-6)
@@ -194,6 +194,30 @@ def test_oracle_prediction_is_exact():
     for _ in range(k):
         g = gates_lib.step(g, p)
     np.testing.assert_allclose(g.pos[0], env_lib._crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
+
+
+@pytest.mark.parametrize("offset, expect", [
+    ((1.5, 0.3, 0.0), 0.0),        # inside the ring already
+    ((1.5, 2.0, 0.0), 0.5),        # 2 m gap - 0.5 m radius - 1.5 m * 0.10 / 0.15 = 1 m reach
+    ((3.0, 0.0, 2.5), 0.0),        # 2.5 - 0.5 - 2 = 0: just reachable at full speed
+    ((0.0, 3.0, 4.0), 4.5),        # on the plane: |(3, 4)| - 0.5, no reach left
+    ((-1.0, 3.0, 4.0), 4.5),       # past the plane counts as on it
+])
+def test_lateral_shortfall_by_hand(offset, expect):
+    p = static_params()
+    got = env_lib.lateral_shortfall(jnp.asarray(offset, jnp.float32), env_lib._as_jax(p))
+    assert float(got) == pytest.approx(expect, abs=1e-6)
+    # the same ratio of speeds at any multiplier: the shortfall does not change
+    fast = env_lib._as_jax(p.replace(drone_speed_mult=3.0))
+    assert float(env_lib.lateral_shortfall(jnp.asarray(offset, jnp.float32), fast)) == pytest.approx(expect, abs=1e-6)
+
+
+def test_observation_carries_the_shortfall_to_the_predicted_crossing_point():
+    p = static_params(obs_mode="oracle")
+    s = hand_state(p, (3.0, 0.5, 0.5))  # gate 0 static at x 3.5, (y, z) = (2.5, 1.5)
+    obs, *_ = step_once(s, HOVER, p)
+    # offset (0.5, 2, 1) m: |(2, 1)| - 0.5 radius - 0.5 * 0.10 / 0.15 reach, over box y = 5 m
+    assert float(obs[18]) == pytest.approx((np.sqrt(5.0) - 0.5 - 0.5 / 1.5) / 5.0, abs=1e-5)
 
 
 # --- transformations --------------------------------------------------------------

@@ -76,6 +76,7 @@ def leaves_equal(a, b):
 
 def test_loop_gives_brax_ppo_train_parameters(loop):
     s = dataclasses.asdict(SETTINGS)
+    assert s.pop("learning_rate_schedule") == "constant"  # ppo.train's only schedule
     epochs = 2
     _, expect, _ = ppo.train(PointMass(), num_timesteps=epochs * loop.env_steps_per_epoch, num_envs=NUM_ENVS,
                              episode_length=EPISODE, seed=7, network_factory=factory, num_evals=epochs + 1,
@@ -113,3 +114,22 @@ def test_state_from_other_settings_is_refused(loop):
         other.from_bytes(data, other.init(0))
     with pytest.raises(ValueError, match="not a (readable )?trainer state"):
         loop.from_bytes(b"\x93\x01\x02\x03", loop.init(0))
+
+
+def test_linear_learning_rate_reaches_zero_at_the_planned_steps(loop):
+    env = wrap(PointMass(), episode_length=EPISODE, action_repeat=1)
+    linear = dataclasses.replace(SETTINGS, learning_rate_schedule="linear")
+    annealed = PPOLoop(env, linear, factory, NUM_ENVS, devices=1, training_steps_per_epoch=3,
+                       anneal_env_steps=loop.env_steps_per_epoch)
+    first, _ = annealed.epoch(annealed.init(3))
+    constant, _ = loop.epoch(loop.init(3))
+    _, policy, value = annealed.params(first)
+    # a smaller learning rate within the first epoch: other parameters than the constant one's
+    assert not np.allclose(np.asarray(jax.tree.leaves(policy)[0]),
+                           np.asarray(jax.tree.leaves(loop.params(constant)[1])[0]))
+    second, _ = annealed.epoch(first)
+    # past the planned steps the rate is 0: the networks stay as they were (the normaliser still counts)
+    leaves_equal(annealed.params(second)[1:], (policy, value))
+    assert annealed.env_steps(second) == 2 * annealed.env_steps_per_epoch
+    with pytest.raises(ValueError, match="anneal_env_steps"):
+        PPOLoop(env, linear, factory, NUM_ENVS, devices=1, training_steps_per_epoch=3)

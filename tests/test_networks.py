@@ -1,0 +1,35 @@
+"""The policy network's priors: the aim prior adds exactly aim_gain * the
+crossing-point offset to the lateral means, and needs no parameters of its own."""
+
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import dronegates_jax as dg
+from dronegates_jax.networks import make_apply_fn
+from dronegates_jax.run_folder import params_template
+from dronegates_jax.training import TrainConfig
+
+
+def test_aim_prior_adds_gain_times_offset_to_the_lateral_means():
+    spec = TrainConfig().resolved()
+    assert spec["aim_gain"] == 20.0
+    plain = {**spec, "aim_gain": 0.0}
+    params = params_template(spec, seed=3)
+    # the prior has no parameters: both specs share one parameter layout
+    assert jax.tree.structure(params) == jax.tree.structure(params_template(plain, seed=3))
+    obs = jax.random.uniform(jax.random.PRNGKey(0), (64, dg.OBS_SIZE), minval=-0.05, maxval=0.05)
+    with_aim = np.arctanh(np.asarray(jax.jit(make_apply_fn(spec))(params, obs), np.float64))
+    without = np.arctanh(np.asarray(jax.jit(make_apply_fn(plain))(params, obs), np.float64))
+    np.testing.assert_allclose(with_aim[:, 1:] - without[:, 1:], 20.0 * np.asarray(obs[:, 13:15]), atol=2e-4)
+    np.testing.assert_allclose(with_aim[:, 0], without[:, 0], atol=1e-6)  # x untouched
+
+
+def test_untrained_policy_steers_at_the_predicted_crossing_point():
+    spec = TrainConfig().resolved()
+    apply = jax.jit(make_apply_fn(spec))
+    params = params_template(spec, seed=0)
+    obs = jnp.zeros((2, dg.OBS_SIZE)).at[0, 13].set(0.4).at[1, 13].set(-0.4)  # gate 1 m to +y / -y
+    action = np.asarray(apply(params, obs))
+    assert action[0, 1] > 0.9 and action[1, 1] < -0.9
