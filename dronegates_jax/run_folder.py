@@ -73,7 +73,8 @@ def params_from_bytes(data: bytes, spec: dict[str, Any], where: str = "parameter
     for k, v in t_flat.items():
         if np.shape(r_flat[k]) != np.shape(v):
             raise RunError(f"{where}: {k} has shape {np.shape(r_flat[k])} but config.json's network needs "
-                           f"{np.shape(v)}; the config and parameters come from different runs")
+                           f"{np.shape(v)}; the config and parameters come from different runs, or the run from a "
+                           f"version with another observation size (re-train it)")
     state = serialization.from_state_dict({"normalizer": template[0], "policy": template[1],
                                            "value": template[2]}, raw)
     return state["normalizer"], state["policy"], state["value"]

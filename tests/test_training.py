@@ -33,12 +33,13 @@ def trained(tmp_path_factory):
 def test_reduced_run_learns(trained):
     out, result = trained
     s = result.summary
-    # An untrained policy passes no gate in 99 % of episodes and never finishes.
+    # The untrained policy already steers at the gates (the aim prior) but does not slow down
+    # for wide gaps: measured 28.5 % success, 2.29 gates. Training must add well beyond that.
     untrained = make_evaluator(result.spec, 512, 200)
     base = summarize(untrained(params_template(result.spec), result.env_params, jax.random.PRNGKey(1)))
-    assert base["success_rate"] <= 0.01
-    assert s["success_rate"] >= 0.25, s  # measured 0.56 for this setting and seed
-    assert s["mean_gates_passed"] > 1.5
+    assert base["success_rate"] < 0.5
+    assert s["success_rate"] >= base["success_rate"] + 0.3, (s, base)  # measured 0.84 for this setting and seed
+    assert s["mean_gates_passed"] > base["mean_gates_passed"] + 0.3
     assert s["env_steps"] >= SMALL["timesteps"] and not s["interrupted"]
 
 
