@@ -57,8 +57,11 @@ def network_factory(spec: dict[str, Any]) -> Callable:
                 # observation[13:15], raw, not normalised) plus what the network
                 # learns. Without it a seed may spend most of its 300k steps
                 # learning which way to steer (README, "Making the course learnable").
-                logits = base_apply(processor_params, policy_params, obs)
-                return logits.at[..., 1:3].add(aim * obs[..., AIM_SLOTS])
+                out = base_apply(processor_params, policy_params, obs)
+                prior = aim * obs[..., AIM_SLOTS]
+                if isinstance(out, tuple):  # "normal": (mean, std)
+                    return out[0].at[..., 1:3].add(prior), out[1]
+                return out.at[..., 1:3].add(prior)  # "tanh_normal": [loc (3), scale (3)]
 
             nets = dataclasses.replace(nets, policy_network=dataclasses.replace(policy, apply=apply))
         if not bias:
@@ -71,7 +74,8 @@ def network_factory(spec: dict[str, Any]) -> Callable:
             # ~0: a zero-mean start drifts into walls before it ever meets a
             # gate (0.3 % of random episodes pass one; 5 % with this bias).
             params = base_init(key)
-            head = sorted(params["params"])[-1]
+            layers = params["params"]  # "normal": the mean head is Dense_0; "tanh_normal": the MLP's last layer
+            head = "Dense_0" if "Dense_0" in layers else sorted(layers, key=lambda n: int(n.split("_")[-1]))[-1]
             params["params"][head]["bias"] = params["params"][head]["bias"].at[0].add(bias)
             return params
 

@@ -184,7 +184,8 @@ class PPOLoop:
 
     @staticmethod
     def optimizer_state(state: LoopState):
-        """The optax state (clip, then Adam's count, mu and nu) of device 0."""
+        """The optax state of device 0: clip, then Adam's count, mu and nu, then the
+        learning rate's (empty when constant, the schedule's step count when linear)."""
         return _unreplicate(state.training).optimizer_state
 
     @staticmethod

@@ -116,6 +116,9 @@ class TrainConfig:
                 EnvParams(**p["env"]).validate()
             except (TypeError, ValueError) as err:
                 raise ConfigError(str(err)) from None
+        if p.get("learning_rate_schedule", "constant") not in ("constant", "linear"):
+            raise ConfigError(f"learning_rate_schedule {p['learning_rate_schedule']!r} is unknown; "
+                              "use constant or linear")
         n = self.num_envs
         if "rollout_transitions" in p:  # paper: n_steps-based geometry
             unroll = max(1, p.pop("rollout_transitions") // n)

@@ -33,3 +33,14 @@ def test_untrained_policy_steers_at_the_predicted_crossing_point():
     obs = jnp.zeros((2, dg.OBS_SIZE)).at[0, 13].set(0.4).at[1, 13].set(-0.4)  # gate 1 m to +y / -y
     action = np.asarray(apply(params, obs))
     assert action[0, 1] > 0.9 and action[1, 1] < -0.9
+
+
+def test_priors_with_the_paper_presets_gaussian():
+    # The unsquashed Gaussian's network returns (mean, std) and keeps its mean head in Dense_0.
+    spec = TrainConfig(preset="paper", overrides={"aim_gain": 5.0, "forward_bias": 0.5}).resolved()
+    params = params_template(spec, seed=1)
+    obs = jnp.zeros((1, dg.OBS_SIZE)).at[0, 13].set(0.04)
+    action = np.asarray(jax.jit(make_apply_fn(spec))(params, obs))[0]
+    # SB3's initialisation scales the mean head by 0.01, so the untrained network adds ~1e-4:
+    # the mean is the priors (forward bias on x, 5 * 0.04 on y)
+    np.testing.assert_allclose(action, [0.5, 0.2, 0.0], atol=1e-3)
