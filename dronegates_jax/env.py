@@ -21,6 +21,8 @@ from dronegates_jax.params import EnvParams
 
 OBS_SIZE = 19
 """Length of the observation vector, the same in every observation mode."""
+CROSSING_OFFSET = slice(12, 15)
+"""Observation slots of the predicted crossing point minus the drone (x, y, z), as 2 * m / box."""
 
 OUTCOMES = ("running", "success", "boundary", "missed_gate", "timeout", "infeasible")
 """Values of ``info["outcome"]`` / ``state.outcome``, by index."""

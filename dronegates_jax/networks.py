@@ -23,7 +23,6 @@ with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
     from brax.training.acme import running_statistics
     from brax.training.agents.ppo import networks as ppo_networks
 
-AIM_SLOTS = slice(13, 15)  # observation: (predicted crossing point - drone) in y, z, as 2 * m / box
 ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
 
 
@@ -47,39 +46,34 @@ def network_factory(spec: dict[str, Any]) -> Callable:
         if preprocess_observations_fn is not None:
             extra["preprocess_observations_fn"] = preprocess_observations_fn
         nets = ppo_networks.make_ppo_networks(observation_size, action_size, **kw, **extra)
+        policy = nets.policy_network
+        apply, init = policy.apply, policy.init
         if aim:
-            policy = nets.policy_network
-            base_apply = policy.apply
-
             def apply(processor_params, policy_params, obs):
                 # A residual policy: the lateral (y, z) means, before the
                 # squash, are aim * (the predicted crossing point - drone,
-                # observation[13:15], raw, not normalised) plus what the network
+                # raw observation, not normalised) plus what the network
                 # learns. Without it a seed may spend most of its 300k steps
                 # learning which way to steer (README, "Making the course learnable").
-                out = base_apply(processor_params, policy_params, obs)
-                prior = aim * obs[..., AIM_SLOTS]
+                out = policy.apply(processor_params, policy_params, obs)
+                prior = aim * obs[..., core.CROSSING_OFFSET][..., 1:]
                 if isinstance(out, tuple):  # "normal": (mean, std)
                     return out[0].at[..., 1:3].add(prior), out[1]
                 return out.at[..., 1:3].add(prior)  # "tanh_normal": [loc (3), scale (3)]
 
-            nets = dataclasses.replace(nets, policy_network=dataclasses.replace(policy, apply=apply))
-        if not bias:
-            return nets
-        policy = nets.policy_network
-        base_init = policy.init
+        if bias:
+            # The Gaussian's mean head is Dense_0; the tanh-Gaussian's is its MLP's last layer.
+            head = "Dense_0" if spec["distribution"] == "normal" else f"hidden_{len(spec['hidden'])}"
 
-        def init(key):
-            # The mean of the x action starts at `bias` (pre-squash) instead of
-            # ~0: a zero-mean start drifts into walls before it ever meets a
-            # gate (0.3 % of random episodes pass one; 5 % with this bias).
-            params = base_init(key)
-            layers = params["params"]  # "normal": the mean head is Dense_0; "tanh_normal": the MLP's last layer
-            head = "Dense_0" if "Dense_0" in layers else sorted(layers, key=lambda n: int(n.split("_")[-1]))[-1]
-            params["params"][head]["bias"] = params["params"][head]["bias"].at[0].add(bias)
-            return params
+            def init(key):
+                # The mean of the x action starts at `bias` (pre-squash) instead of
+                # ~0: a zero-mean start drifts into walls before it ever meets a
+                # gate (0.3 % of random episodes pass one; 5 % with this bias).
+                params = policy.init(key)
+                params["params"][head]["bias"] = params["params"][head]["bias"].at[0].add(bias)
+                return params
 
-        return dataclasses.replace(nets, policy_network=dataclasses.replace(policy, init=init))
+        return dataclasses.replace(nets, policy_network=dataclasses.replace(policy, apply=apply, init=init))
 
     return make
 

@@ -43,6 +43,7 @@ with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
     from brax.training.agents.ppo.train import TrainingState
 
 AXIS = "i"  # the pmap axis Brax's trainer uses
+LEARNING_RATE_SCHEDULES = ("constant", "linear")
 
 
 @flax.struct.dataclass
@@ -80,6 +81,11 @@ class PPOSettings:
     # CleanRL's PPO does; the optimiser's own step count drives it.
     learning_rate_schedule: str = "constant"
 
+    def __post_init__(self):
+        if self.learning_rate_schedule not in LEARNING_RATE_SCHEDULES:
+            raise ValueError(f"learning_rate_schedule {self.learning_rate_schedule!r} is unknown; use one of "
+                             f"{', '.join(LEARNING_RATE_SCHEDULES)}")
+
     @classmethod
     def from_spec(cls, spec: dict[str, Any]) -> "PPOSettings":
         return cls(**{f.name: spec[f.name] for f in dataclasses.fields(cls)
@@ -112,8 +118,6 @@ class PPOLoop:
         if (s.batch_size * s.num_minibatches) % num_envs or num_envs % devices:
             raise ValueError(f"{num_envs} envs do not split into {s.num_minibatches} minibatches of "
                              f"{s.batch_size} on {devices} devices")
-        if s.learning_rate_schedule not in ("constant", "linear"):
-            raise ValueError(f"learning_rate_schedule {s.learning_rate_schedule!r} is unknown; use constant or linear")
         if s.learning_rate_schedule == "linear" and not anneal_env_steps:
             raise ValueError("a linear learning-rate schedule needs anneal_env_steps (the run's planned env steps)")
         self.env, self.settings, self.num_envs, self.devices = env, s, num_envs, devices

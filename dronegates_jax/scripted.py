@@ -8,6 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from dronegates_jax.env import CROSSING_OFFSET
 from dronegates_jax.params import EnvParams
 
 
@@ -19,7 +20,7 @@ def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.2
     (down to 20 %) in proportion to the gap, so the drone does not reach the
     plane before it has lined up."""
     box = jnp.asarray(params.box_size)
-    offset = obs[..., 12:15] * box / 2.0  # predicted crossing point - drone, m
+    offset = obs[..., CROSSING_OFFSET] * box / 2.0  # predicted crossing point - drone, m
     vmax = jnp.asarray(params.v_max) * params.drone_speed_mult
     lateral = jnp.clip(offset[..., 1:] / vmax[1:], -1.0, 1.0)
     gap = jnp.linalg.norm(offset[..., 1:], axis=-1)

@@ -116,9 +116,6 @@ class TrainConfig:
                 EnvParams(**p["env"]).validate()
             except (TypeError, ValueError) as err:
                 raise ConfigError(str(err)) from None
-        if p.get("learning_rate_schedule", "constant") not in ("constant", "linear"):
-            raise ConfigError(f"learning_rate_schedule {p['learning_rate_schedule']!r} is unknown; "
-                              "use constant or linear")
         n = self.num_envs
         if "rollout_transitions" in p:  # paper: n_steps-based geometry
             unroll = max(1, p.pop("rollout_transitions") // n)
@@ -144,6 +141,10 @@ class TrainConfig:
             raise ConfigError(f"--num-envs {n} on {self.devices} devices gives {n // self.devices} envs per device, "
                               f"which do not split into {p['num_minibatches']} minibatches; use a multiple of "
                               f"{p['num_minibatches'] * self.devices}")
+        try:
+            PPOSettings.from_spec(p)  # the PPO settings check themselves (the learning-rate schedule)
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
         return p
 
 
