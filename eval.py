@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, writable_dir
+from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, skip_final_collection, writable_dir
 
 SWEEPS = ("speed",)
 DEFAULT_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
@@ -177,4 +177,6 @@ def write_sweep(out: Path, rows, runs, args):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    skip_final_collection()
+    sys.exit(code)

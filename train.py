@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, writable_dir
+from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, skip_final_collection, writable_dir
 
 PRESETS = ("fast", "paper")
 OBS_MODES = ("imm", "cv", "none", "oracle")
@@ -129,4 +129,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    skip_final_collection()
+    sys.exit(code)

@@ -8,8 +8,10 @@ Every run is `python train.py ...` in a subprocess (so wall time is the whole
 process, and peak memory is that process's), with its summary.json read back.
 - seeds: `train.py --num-envs 1024 --seed S` for S in --seeds; success_rate on
   1,024 fresh episodes; mean and std over seeds.
-- timing: the same command with an empty compilation cache (cold), then again
-  with the cache it filled (warm).
+- timing: the same command with an empty compilation cache (cold, --cold-runs
+  times, each its own empty cache), then again on the cache the first filled
+  (warm, --warm-runs times): medians, min and max, and whether every run wrote
+  the same policy bytes.
 - scaling: --num-envs 256, 1024, 4096: steady training steps/s (env steps
   between the first and last epoch-end over the wall time between them) and
   the process's peak resident memory.
@@ -41,22 +43,39 @@ def main(argv=None) -> None:
                     choices=["seeds", "timing", "scaling"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--envs", type=int, nargs="+", default=[256, 1024, 4096])
+    ap.add_argument("--cold-runs", type=int, default=3, help="timing: processes with an empty cache each")
+    ap.add_argument("--warm-runs", type=int, default=5, help="timing: processes on the first cold run's cache")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="bench_train-"))
     cache = str(work / "cache")
     out: dict = {"benchmark": "bench_train", "command": "python benchmarks/bench_train.py " + " ".join(argv or sys.argv[1:]),
                  "machine": machine()}
     if "timing" in args.parts:
-        cold_cache = str(work / "cold-cache")
-        cold = train_process(["--num-envs", "1024"], work / "cold", cold_cache)
-        warm = train_process(["--num-envs", "1024"], work / "warm", cold_cache)
+        # Repeated: on this shared 2-core VM one process's wall time varies by
+        # ~15 % from run to run; the goal is read on the medians.
+        colds = [train_process(["--num-envs", "1024"], work / f"cold{i}", str(work / f"cold-cache{i}"))
+                 for i in range(args.cold_runs)]
+        warms = [train_process(["--num-envs", "1024"], work / f"warm{i}", str(work / "cold-cache0"))
+                 for i in range(args.warm_runs)]
+
+        def stats(runs, key):
+            values = [r["process_wall_s"] if key == "process" else r["summary"][key] for r in runs]
+            return {"runs": values, "median": statistics.median(values), "min": min(values), "max": max(values)}
+
         out["timing"] = {
-            "cold_process_s": cold["process_wall_s"], "warm_process_s": warm["process_wall_s"],
-            "cold_compile_s": cold["summary"]["compile_seconds"], "warm_compile_s": warm["summary"]["compile_seconds"],
-            "cold_train_s": cold["summary"]["train_seconds"], "warm_train_s": warm["summary"]["train_seconds"],
-            "env_steps": warm["summary"]["env_steps"], "goal": "warm <= 10 s, cold <= 20 s"}
-        print(f"timing: cold {cold['process_wall_s']:.1f} s (compile {cold['summary']['compile_seconds']:.1f} s), "
-              f"warm {warm['process_wall_s']:.1f} s (compile {warm['summary']['compile_seconds']:.1f} s)", flush=True)
+            "cold_process_s": stats(colds, "process"), "warm_process_s": stats(warms, "process"),
+            "cold_compile_s": stats(colds, "compile_seconds"), "warm_compile_s": stats(warms, "compile_seconds"),
+            "cold_train_s": stats(colds, "train_seconds"), "warm_train_s": stats(warms, "train_seconds"),
+            "warm_programs": warms[-1]["summary"]["programs"], "env_steps": warms[0]["summary"]["env_steps"],
+            "same_policy": len({(work / f"{n}/policy.msgpack").read_bytes()
+                                for n in [f"cold{i}" for i in range(len(colds))] +
+                                [f"warm{i}" for i in range(len(warms))]}) == 1,
+            "goal": "warm <= 10 s, cold <= 20 s (medians)"}
+        t = out["timing"]
+        print(f"timing: cold median {t['cold_process_s']['median']:.1f} s {t['cold_process_s']['runs']} "
+              f"(compile {t['cold_compile_s']['median']:.1f} s), warm median {t['warm_process_s']['median']:.1f} s "
+              f"{t['warm_process_s']['runs']} (compile {t['warm_compile_s']['median']:.1f} s, programs "
+              f"{t['warm_programs']}), every run the same policy: {t['same_policy']}", flush=True)
     if "seeds" in args.parts:
         runs = []
         for seed in args.seeds:

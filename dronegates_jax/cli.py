@@ -18,6 +18,15 @@ def fail(message: str, code: int = 2):
     raise SystemExit(code)
 
 
+def skip_final_collection() -> None:
+    """Called as a command line returns: the interpreter's last garbage
+    collection over JAX's and Brax's objects takes ~0.6 s of a ~10 s run;
+    frozen objects are skipped (every output file is already closed)."""
+    import gc
+
+    gc.freeze()
+
+
 def writable_dir(out: Path) -> Path:
     """Creates ``out`` if needed and proves it takes a file, or fails (exit 2)
     with a one-line message, before any long work starts."""

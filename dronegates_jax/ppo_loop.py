@@ -33,6 +33,7 @@ import optax
 from flax import serialization
 
 from dronegates_jax.cli import quiet_stdout
+from dronegates_jax.program_cache import LazyProgram, ProgramCache
 
 with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
     from brax import envs
@@ -110,10 +111,17 @@ class PPOLoop:
     LoopState and the epoch's mean loss metrics. One compile serves every epoch.
     With ``settings.learning_rate_schedule == "linear"`` the learning rate falls
     linearly from ``learning_rate`` to 0 at ``anneal_env_steps`` env steps (the
-    run's planned length; it stays 0 beyond)."""
+    run's planned length; it stays 0 beyond).
+
+    With ``programs`` (a ProgramCache) the reset and the epoch are compiled
+    through it at their first call, so a later process with the same settings
+    loads them instead of tracing them; ``description`` then says what the env
+    and the network factory bake in (JSON-able: the preset and env parameters),
+    the loop adds its own settings."""
 
     def __init__(self, env: envs.Env, settings: PPOSettings, network_factory: Callable, num_envs: int,
-                 devices: int, training_steps_per_epoch: int, anneal_env_steps: int | None = None):
+                 devices: int, training_steps_per_epoch: int, anneal_env_steps: int | None = None,
+                 programs: ProgramCache | None = None, description: dict[str, Any] | None = None):
         s = settings
         if (s.batch_size * s.num_minibatches) % num_envs or num_envs % devices:
             raise ValueError(f"{num_envs} envs do not split into {s.num_minibatches} minibatches of "
@@ -147,6 +155,16 @@ class PPOLoop:
         # being traced and compiled again.
         self._reshard = jax.pmap(lambda tree: tree, axis_name=AXIS)
         self._epoch = jax.pmap(self._training_epoch, axis_name=AXIS, donate_argnums=(0, 1))
+        self._first = jax.jit(self._first_keys_and_params)
+        if programs is not None:
+            if description is None:
+                raise ValueError("a ProgramCache needs a description of the env and the network")
+            described = {**description, "loop": {**dataclasses.asdict(s), "num_envs": num_envs, "devices": devices,
+                                                 "training_steps_per_epoch": self.training_steps_per_epoch,
+                                                 "anneal_env_steps": anneal_env_steps}}
+            self._first = LazyProgram(programs, "init", self._first, described)
+            self._reset = LazyProgram(programs, "reset", self._reset, described)
+            self._epoch = LazyProgram(programs, "epoch", self._epoch, described)
 
     # -- the state ------------------------------------------------------------------
 
@@ -155,7 +173,19 @@ class PPOLoop:
         (normaliser, policy, value) replaces the initial parameters as Brax's
         ``restore_params`` does (the optimiser starts fresh), and the env-step
         count starts at ``env_steps`` (it does not enter the PPO maths)."""
-        key = jax.random.PRNGKey(seed)
+        key_envs, local_key, params, optimizer_state, normalizer = self._first(jax.random.PRNGKey(seed))
+        env_state = self._reset(key_envs)
+        training = TrainingState(optimizer_state=optimizer_state, params=params, normalizer_params=normalizer,
+                                 env_steps=types.UInt64(hi=env_steps >> 32, lo=env_steps & 0xFFFFFFFF))
+        if restore_params is not None:
+            training = training.replace(normalizer_params=restore_params[0], params=training.params.replace(
+                policy=restore_params[1], value=restore_params[2]))
+        return LoopState(training=self._replicate(training), env_state=env_state, key=local_key)
+
+    def _first_keys_and_params(self, key: jax.Array):
+        """Brax's key splits for the (2,) key of a seed, then the envs' reset keys
+        (D, N/D, 2), the next epoch's key, the initial networks, optimiser state
+        and normaliser; one jitted program instead of dozens of eager ops."""
         global_key, local_key = jax.random.split(key)
         local_key = jax.random.fold_in(local_key, jax.process_index())
         local_key, key_env, _eval_key = jax.random.split(local_key, 3)
@@ -163,17 +193,10 @@ class PPOLoop:
         # as ppo.train: each process steps num_envs / process_count of the envs
         key_envs = jax.random.split(key_env, self.num_envs // jax.process_count())
         key_envs = key_envs.reshape(self.devices, -1, *key_env.shape)
-        env_state = self._reset(key_envs)
         params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
                                              value=self.network.value_network.init(key_value))
-        training = TrainingState(
-            optimizer_state=self.optimizer.init(params), params=params,
-            normalizer_params=running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32"))),
-            env_steps=types.UInt64(hi=env_steps >> 32, lo=env_steps & 0xFFFFFFFF))
-        if restore_params is not None:
-            training = training.replace(normalizer_params=restore_params[0], params=training.params.replace(
-                policy=restore_params[1], value=restore_params[2]))
-        return LoopState(training=self._replicate(training), env_state=env_state, key=local_key)
+        normalizer = running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32")))
+        return key_envs, local_key, params, self.optimizer.init(params), normalizer
 
     def _replicate(self, tree):
         """One copy per device, laid out as the epoch's own outputs are."""
@@ -227,12 +250,14 @@ class PPOLoop:
 
     # -- one epoch ----------------------------------------------------------------------
 
-    def epoch(self, state: LoopState) -> tuple[LoopState, dict[str, float]]:
-        """``training_steps_per_epoch`` PPO training steps. Donates ``state``."""
+    def epoch(self, state: LoopState) -> tuple[LoopState, dict[str, jax.Array]]:
+        """``training_steps_per_epoch`` PPO training steps. Donates ``state``.
+        Returns as soon as the epoch is dispatched (JAX's asynchronous
+        dispatch): the next state and the epoch's mean loss metrics, each (D,)
+        (one per device), are device arrays that reading waits for."""
         epoch_key, local_key = jax.random.split(state.key)
         epoch_keys = jax.random.split(epoch_key, self.devices)
         training, env_state, metrics = self._epoch(state.training, state.env_state, epoch_keys)
-        metrics = {k: float(np.mean(np.asarray(v))) for k, v in metrics.items()}
         return LoopState(training=training, env_state=env_state, key=local_key), metrics
 
     def _training_epoch(self, training: TrainingState, env_state: envs.State, key: jax.Array):
@@ -286,4 +311,12 @@ class PPOLoop:
 
 
 def _unreplicate(tree):
-    return jax.tree.map(lambda x: x.addressable_shards[0].data.squeeze(0) if isinstance(x, jax.Array) else x, tree)
+    """Device 0's copy of every leaf of a device tree or of its host copy
+    (``jax.device_get``), as host arrays: numpy indexing, no program per leaf shape."""
+
+    def first(x):
+        if isinstance(x, jax.Array):
+            return np.asarray(x.addressable_shards[0].data)[0, ...]
+        return x[0, ...] if isinstance(x, np.ndarray) else x
+
+    return jax.tree.map(first, tree)

@@ -26,6 +26,7 @@ from dronegates_jax.io import atomic_write_bytes, read_float_csv, write_json
 from dronegates_jax.params import OBS_MODES, EnvParams
 from dronegates_jax.networks import make_apply_fn, network_factory
 from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
+from dronegates_jax.program_cache import LazyProgram, ProgramCache
 from dronegates_jax.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SNAPSHOT_DIR, SUMMARY_FILE,
                                        TRAINER_FILE, RunError, env_params_to_json, load_run, params_to_bytes)
 
@@ -151,20 +152,29 @@ class TrainConfig:
 def evaluate_params(evaluator, params, env_params: EnvParams, key: jax.Array, num_episodes: int) -> dict:
     """``summarize`` over ``num_episodes`` fresh episodes, run as chunks of the
     evaluator's batch (rounded up to whole chunks), each chunk with its own key."""
+    return collect_evaluation(dispatch_evaluation(evaluator, params, env_params, key, num_episodes), num_episodes)
+
+
+def dispatch_evaluation(evaluator, params, env_params: EnvParams, key: jax.Array, num_episodes: int) -> list:
+    """``evaluate_params``'s chunks, queued on the device (not waited for)."""
+    chunks = [evaluator(params, env_params, jax.random.fold_in(key, 0))]
+    size = int(np.shape(chunks[0]["success"])[0])
+    chunks += [evaluator(params, env_params, jax.random.fold_in(key, k)) for k in range(1, -(-num_episodes // size))]
+    return chunks
+
+
+def collect_evaluation(chunks: list, num_episodes: int) -> dict:
+    """Waits for ``dispatch_evaluation``'s chunks and summarises the first ``num_episodes`` episodes."""
     from dronegates_jax.evaluation import summarize
 
-    chunks = []
-    k = 0
-    while sum(int(np.asarray(c["success"]).size) for c in chunks) < num_episodes:
-        chunks.append({n: np.asarray(v) for n, v in evaluator(params, env_params, jax.random.fold_in(key, k)).items()})
-        k += 1
-    merged = {n: np.concatenate([c[n] for c in chunks])[:max(num_episodes, 1)] for n in chunks[0]}
+    merged = {n: np.concatenate([np.asarray(c[n]) for c in chunks])[:max(num_episodes, 1)] for n in chunks[0]}
     return summarize(merged)
 
 
-def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
+def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, programs: ProgramCache | None = None):
     """jitted (params, env_params, key) -> per-episode results of ``num_episodes``
-    fresh episodes (see evaluation.rollout); compiled once for all checkpoints."""
+    fresh episodes (see evaluation.rollout); compiled once for all checkpoints
+    (through ``programs`` when given: loaded, not traced, by a later run)."""
     from dronegates_jax.evaluation import rollout
 
     apply = make_apply_fn(spec)
@@ -173,12 +183,18 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int):
     def run(params, env_params, key):
         return rollout(functools.partial(apply, params), env_params, key, num_episodes, horizon, pred_error=False)
 
-    return run
+    return LazyProgram(programs or ProgramCache(None), "evaluator", run,
+                       {"spec": _jsonable(spec), "episodes": num_episodes, "horizon": horizon})
+
+
+def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()}
 
 
 # --- compilation cache and timing -------------------------------------------------------
 
 DEFAULT_CACHE = Path.home() / ".cache" / "dronegates_jax" / "xla"
+PROGRAM_DIR = "programs"  # ProgramCache's executables, inside the compilation cache directory
 
 
 def enable_compile_cache(path: str | Path | None = None) -> Path | None:
@@ -281,6 +297,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cache = enable_compile_cache(compile_cache)
+    programs = ProgramCache(cache / PROGRAM_DIR if cache else None)
     timer = CompileTimer()
     env_params = _env_params(config, spec)
     env = DroneGatesEnv(env_params)
@@ -304,7 +321,8 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     # travels), the added steps for a parameters-only resume (a fresh count).
     anneal = planned if resume and not resume.trainer_state else total
     loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, network_factory(spec),
-                   config.num_envs, config.devices, per_epoch, anneal_env_steps=anneal)
+                   config.num_envs, config.devices, per_epoch, anneal_env_steps=anneal, programs=programs,
+                   description={"spec": _jsonable(spec), "env_params": env_params_to_json(env_params)})
     init_seed = config.seed
     if resume and resume.trainer_state:
         try:
@@ -319,8 +337,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
                               "optimizer_state": "restored" if resume.trainer_state else
                               f"reinitialised (no {TRAINER_FILE} in the run)"})
     write_json(out / CONFIG_FILE, {
-        "train": dataclasses.asdict(config), "spec": {k: (list(v) if isinstance(v, tuple) else v)
-                                                     for k, v in spec.items()},
+        "train": dataclasses.asdict(config), "spec": _jsonable(spec),
         "env_params": env_params_to_json(env_params), "planned_env_steps": total,
         "training_steps_per_epoch": per_epoch,
         "continuations": continuations, "versions": _versions(),
@@ -339,19 +356,21 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     # Progress comes from fresh evaluation episodes at every epoch boundary
     # (not from Brax's per-step training-metrics callback: a host callback
     # makes the training program uncacheable and syncs the host every step).
-    probe = make_evaluator(spec, PROBE_EPISODES, horizon)
+    probe = make_evaluator(spec, PROBE_EPISODES, horizon, programs)
     probe_key = jax.random.PRNGKey(20_000 + config.seed)
 
-    def checkpoint(loop_state):
-        step = loop.env_steps(loop_state)
-        params = loop.params(loop_state)
+    def checkpoint(host_state, probe_result):
+        """Writes the checkpoint of ``host_state`` (a host copy of a LoopState)
+        while the next epoch runs; ``probe_result`` is its evaluation, dispatched."""
+        step = loop.env_steps(host_state)
+        params = loop.params(host_state)
         data = params_to_bytes(params)
         atomic_write_bytes(out / POLICY_FILE, data)
         state["checkpoint_step"] = step
         while state["snap_steps"] and step >= state["snap_steps"][0]:
             state["snap_steps"].pop(0)
             atomic_write_bytes(out / SNAPSHOT_DIR / f"step_{step:09d}.msgpack", data)
-        res = {k: np.asarray(v) for k, v in probe(params, env_params, probe_key).items()}
+        res = {k: np.asarray(v) for k, v in probe_result.items()}
         wall = time.perf_counter() - t_start
         row = {"env_steps": step, "wall_seconds": round(wall, 3),
                "episode_reward": float(res["return"].mean()), "episode_reward_std": float(res["return"].std()),
@@ -361,7 +380,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         rows.append(row)
         _write_metrics(out / METRICS_FILE, rows)
         # last: a resume starts from this state, so every step it counts has its metrics row
-        atomic_write_bytes(out / TRAINER_FILE, loop.to_bytes(loop_state))
+        atomic_write_bytes(out / TRAINER_FILE, loop.to_bytes(host_state))
         if writer is not None:
             for name in ("episode_reward", "episode_length", "success_rate", "gates_passed", "steps_per_s"):
                 writer.add_scalar(f"eval/{name}", row[name], step)
@@ -370,11 +389,23 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
             progress(Progress(step, total, wall, row))
 
     interrupted = False
+    # JAX dispatches asynchronously: each epoch is queued before the previous
+    # one's checkpoint is written and its probe episodes run beside it (the
+    # epoch donates its input, so the checkpoint works from a host copy), and
+    # the first epoch runs while the evaluator loads and matplotlib imports.
     try:
-        for _ in range(epochs):
-            loop_state, _ = loop.epoch(loop_state)
-            checkpoint(loop_state)
-        params = loop.params(loop_state)
+        first_params = loop.params(loop_state)  # a host copy, before the epoch donates the state
+        loop_state, _ = loop.epoch(loop_state)
+        probe.prepare(first_params, env_params, probe_key)
+        from dronegates_jax import plots  # noqa: F401  (imported while the first epoch runs)
+
+        for k in range(epochs):
+            host_state = jax.device_get(loop_state)  # waits for epoch k
+            probe_result = probe(loop.params(host_state), env_params, probe_key)
+            if k + 1 < epochs:
+                loop_state, _ = loop.epoch(loop_state)
+            checkpoint(host_state, probe_result)
+        params = loop.params(host_state)
     except KeyboardInterrupt:
         interrupted = True
     train_seconds = time.perf_counter() - t_start
@@ -384,6 +415,13 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     summary: dict[str, Any] = {"interrupted": interrupted, "env_steps": state["checkpoint_step"] or start,
                                "planned_env_steps": total, "train_seconds": round(train_seconds, 2),
                                "compile_seconds": round(timer.seconds, 2), "continuations": continuations}
+    if not interrupted:
+        # Fresh episodes through the core env at the trained speeds, never seen
+        # in training, in chunks of the probe's shape (one program), queued to
+        # run while the training curve is drawn.
+        t_eval = time.perf_counter()
+        pending = dispatch_evaluation(probe, params, env_params, jax.random.PRNGKey(10_000 + config.seed),
+                                      config.eval_episodes)
     if rows:
         from dronegates_jax import plots
 
@@ -393,14 +431,12 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         write_json(out / SUMMARY_FILE, summary)
         raise KeyboardInterrupt
     summary["env_steps"] = total
-    # Fresh episodes through the core env at the trained speeds, never seen in
-    # training, in chunks of the probe's shape (one program to trace and compile).
-    t_eval = time.perf_counter()
-    summary.update(evaluate_params(probe, params, env_params, jax.random.PRNGKey(10_000 + config.seed),
-                                   config.eval_episodes))
+    summary.update(collect_evaluation(pending, config.eval_episodes))
     summary["eval_seconds"] = round(time.perf_counter() - t_eval, 2)
     summary["steps_per_s"] = round(planned / max(train_seconds, 1e-9))
     summary["compile_seconds"] = round(timer.seconds, 2)
+    # the reset, init, epoch and evaluator programs: loaded from the program cache or compiled
+    summary["programs"] = {"loaded": programs.hits, "compiled": programs.misses}
     summary["peak_rss_mb"] = _peak_rss_mb()
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
     write_json(out / SUMMARY_FILE, summary)

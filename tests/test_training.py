@@ -236,14 +236,21 @@ def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
 
 
 def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_path):
+    """Also through the program cache: the second run loads the first's
+    programs (init, reset, epoch, evaluator) instead of tracing them, and
+    gives the same bytes as the run compiled without any cache."""
     out, _ = trained
-    again = tmp_path / "again"
-    train(TrainConfig(**SMALL), again, compile_cache="off")
-    assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
-
-    assert metric_columns(again) == metric_columns(out)
-    a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
-    assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
+    cache = tmp_path / "cache"
+    for name, loaded in (("compiles", 0), ("loads", 4)):
+        again = tmp_path / name
+        res = train(TrainConfig(**SMALL), again, compile_cache=cache)
+        assert res.summary["programs"] == {"loaded": loaded, "compiled": 4 - loaded}
+        assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
+        assert (again / "trainer_state.msgpack").read_bytes() == (out / "trainer_state.msgpack").read_bytes()
+        assert metric_columns(again) == metric_columns(out)
+        a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
+        assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
+    assert len(list((cache / "programs").glob("*.bin"))) == 4
 
 
 def test_train_cli_resume_errors(tmp_path, trained):

@@ -1,0 +1,148 @@
+"""Compiled programs kept on disk between runs, so a warm run skips tracing too.
+
+JAX's persistent compilation cache saves XLA's compile, not the work before
+it: every process still traces the Python code into a jaxpr and lowers it to
+StableHLO to compute the cache key, which for the PPO epoch, the env reset and
+the evaluator is ~5 s of a 15 s run on 2 CPU cores. ``ProgramCache`` stores the
+compiled executable itself (``jax.experimental.serialize_executable``) under a
+key of everything that determines it, and loads it back without tracing.
+
+The key hashes: the caller's description of the program (the resolved preset,
+env parameters and batch geometry: what the Python closure bakes in), the
+arguments' tree structure, shapes, dtypes and shardings, the source of every
+module of this package, the versions of jax, jaxlib, brax, flax, optax, chex
+and numpy, JAX's configuration, XLA_FLAGS, and the devices. Change any of them
+and the program is compiled afresh. A file that cannot be read or loaded is
+compiled again and rewritten (atomically), never trusted.
+
+The stored executable is pickled, as JAX's serialize_executable makes it: like
+JAX's own cache (compiled machine code), a cache directory is trusted; never
+point one at files from elsewhere. Run folders never hold pickles.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import pickle
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+
+from dronegates_jax.io import atomic_write_bytes
+
+_VERSIONED = ("jax", "jaxlib", "brax", "flax", "optax", "chex", "numpy")
+
+
+@functools.cache
+def _environment_digest() -> str:
+    """What every program's key shares: this package's source, library
+    versions, JAX's configuration, XLA_FLAGS and the devices."""
+    h = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    versions = {}
+    for name in _VERSIONED:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    h.update(json.dumps(versions, sort_keys=True).encode())
+    h.update(json.dumps({k: repr(v) for k, v in jax.config.values.items()}, sort_keys=True).encode())
+    h.update(os.environ.get("XLA_FLAGS", "").encode())
+    h.update(repr([(d.platform, d.device_kind, d.id) for d in jax.devices()]).encode())
+    return h.hexdigest()
+
+
+def program_key(name: str, description: dict[str, Any], args: tuple) -> str:
+    """The hex key of program ``name`` described by ``description`` (JSON-able)
+    and called with ``args``."""
+    leaves, tree = jax.tree.flatten(args)
+    signature = [(tuple(getattr(x, "shape", ())), str(getattr(x, "dtype", type(x).__name__)),
+                  str(getattr(x, "sharding", ""))) for x in leaves]
+    h = hashlib.sha256(_environment_digest().encode())
+    h.update(json.dumps({"name": name, "description": description}, sort_keys=True, default=repr).encode())
+    h.update(repr(tree).encode() + repr(signature).encode())
+    return h.hexdigest()[:40]
+
+
+class ProgramCache:
+    """Compiles jitted or pmapped functions ahead of time, through a directory
+    of serialised executables (``None``: compile in memory only).
+
+    ``compiled(name, fn, args, description)`` returns ``fn.lower(*args).compile()``
+    (a ``jax.stages.Compiled``, called like ``fn``; it donates what ``fn``
+    donates), loaded from the directory when a program of the same key is there.
+    ``hits`` and ``misses`` count what happened."""
+
+    def __init__(self, directory: str | Path | None):
+        self.directory = Path(directory) if directory is not None else None
+        self.hits = 0
+        self.misses = 0
+
+    def compiled(self, name: str, fn, args: tuple, description: dict[str, Any]) -> jax.stages.Compiled:
+        if self.directory is None:
+            self.misses += 1
+            return fn.lower(*args).compile()
+        from jax.experimental import serialize_executable
+
+        path = self.directory / f"{name}-{program_key(name, description, args)}.bin"
+        if path.exists():
+            try:
+                payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+                program = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+                self.hits += 1
+                return program
+            except Exception:  # unreadable or from an incompatible build: compile it again
+                pass
+        self.misses += 1
+        lowered = fn.lower(*args)
+        program = _compile_bypassing_persistent_cache(lowered)
+        try:
+            payload, in_tree, out_tree = serialize_executable.serialize(program)
+        except (ValueError, NotImplementedError):  # e.g. a program with closed-over constants
+            return program
+        self.directory.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, pickle.dumps((payload, in_tree, out_tree)))
+        return program
+
+
+def _compile_bypassing_persistent_cache(lowered) -> jax.stages.Compiled:
+    """``lowered.compile()`` by XLA itself: an executable fetched from JAX's
+    persistent cache serialises without its kernels (jax 0.9.2: "Function ...
+    not found" when the reloaded copy runs). JAX decides once per process
+    whether its cache is on, so the cache is switched off and reset around the
+    compile (public API), then on and reset again."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    enabled = jax.config.values["jax_enable_compilation_cache"]
+    jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", enabled)
+        compilation_cache.reset_cache()
+
+
+class LazyProgram:
+    """``fn`` compiled through ``cache`` at its first call (from that call's
+    arguments), then called compiled; every later call must have the same
+    shapes. ``fn`` is a jitted or pmapped function."""
+
+    def __init__(self, cache: ProgramCache, name: str, fn, description: dict[str, Any]):
+        self.cache, self.name, self.fn, self.description = cache, name, fn, description
+        self._program: Callable | None = None
+
+    def prepare(self, *args) -> None:
+        """Compiles (or loads) the program for ``args`` now, without running it."""
+        if self._program is None:
+            self._program = self.cache.compiled(self.name, self.fn, args, self.description)
+
+    def __call__(self, *args):
+        self.prepare(*args)
+        return self._program(*args)

@@ -1,0 +1,102 @@
+"""ProgramCache: a program loaded from disk computes what the jitted function
+computes, in this process and in a fresh one (also when JAX's persistent
+cache already held it), and anything that changes the program changes its key."""
+
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dronegates_jax.program_cache import LazyProgram, ProgramCache, program_key
+
+
+@jax.jit
+def f(x, y):
+    # reductions, a loop and a fusion: what the PPO epoch is made of
+    def body(c, _):
+        return jnp.tanh(c @ y) + jnp.max(c, axis=1, keepdims=True), jnp.sum(c)
+
+    return jax.lax.scan(body, x, None, length=4)
+
+
+ARGS = (jnp.arange(12.0).reshape(3, 4) / 10, jnp.eye(4) * 0.5)
+
+
+def same(a, b):
+    return all(np.array_equal(np.asarray(u), np.asarray(v)) for u, v in
+               zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
+def test_a_loaded_program_computes_what_the_jitted_function_does(tmp_path):
+    first = ProgramCache(tmp_path)
+    compiled = first.compiled("f", f, ARGS, {"what": "test"})
+    assert (first.hits, first.misses) == (0, 1) and len(list(tmp_path.glob("f-*.bin"))) == 1
+    again = ProgramCache(tmp_path)
+    loaded = again.compiled("f", f, ARGS, {"what": "test"})
+    assert (again.hits, again.misses) == (1, 0)
+    expect = f(*ARGS)
+    assert same(compiled(*ARGS), expect) and same(loaded(*ARGS), expect)
+
+
+def test_what_changes_the_program_changes_the_key():
+    base = program_key("f", {"a": 1}, ARGS)
+    assert program_key("f", {"a": 1}, ARGS) == base
+    assert program_key("g", {"a": 1}, ARGS) != base
+    assert program_key("f", {"a": 2}, ARGS) != base
+    assert program_key("f", {"a": 1}, (ARGS[0][:2], ARGS[1])) != base  # a shape
+    assert program_key("f", {"a": 1}, (ARGS[0].astype(jnp.int32), ARGS[1])) != base  # a dtype
+    assert program_key("f", {"a": 1}, ({"x": ARGS[0]}, ARGS[1])) != base  # the tree
+
+
+def test_an_unreadable_file_is_compiled_again_and_replaced(tmp_path):
+    ProgramCache(tmp_path).compiled("f", f, ARGS, {})
+    (path,) = tmp_path.glob("f-*.bin")
+    path.write_bytes(b"not a program")
+    cache = ProgramCache(tmp_path)
+    assert same(cache.compiled("f", f, ARGS, {})(*ARGS), f(*ARGS)) and cache.misses == 1
+    assert ProgramCache(tmp_path).compiled("f", f, ARGS, {}) is not None and path.read_bytes() != b"not a program"
+
+
+def test_lazy_program_compiles_once_at_the_first_call(tmp_path):
+    cache = ProgramCache(tmp_path)
+    lazy = LazyProgram(cache, "f", f, {})
+    assert cache.misses == 0
+    assert same(lazy(*ARGS), f(*ARGS)) and same(lazy(*ARGS), f(*ARGS))
+    assert (cache.hits, cache.misses) == (0, 1)
+
+
+SCRIPT = textwrap.dedent("""
+    import sys, jax, jax.numpy as jnp, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_program_cache import f, ARGS
+    from dronegates_jax.program_cache import ProgramCache
+    jax.config.update("jax_compilation_cache_dir", {xla!r})
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    f(*ARGS)  # JAX's persistent cache now holds (or already held) f
+    jax.clear_caches()
+    cache = ProgramCache({programs!r})
+    out = cache.compiled("f", f, ARGS, {{}})(*ARGS)
+    ok = all(np.array_equal(np.asarray(a), np.asarray(b))
+             for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(f(*ARGS))))
+    print(cache.hits, cache.misses, ok)
+""")
+
+
+def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path):
+    """The failure this guards against: an executable JAX fetched from its
+    persistent cache serialises without its kernels, and the copy loaded by
+    the next process fails to run. ProgramCache compiles its own."""
+    from pathlib import Path
+
+    script = SCRIPT.format(tests=str(Path(__file__).parent), xla=str(tmp_path / "xla"),
+                           programs=str(tmp_path / "programs"))
+    lines = []
+    for _ in range(3):  # 1: compiles; 2 and 3: load, with the persistent cache warm
+        res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr[-2000:]
+        lines.append(res.stdout.split()[-3:])
+    assert lines == [["0", "1", "True"], ["1", "0", "True"], ["1", "0", "True"]]
