@@ -10,7 +10,7 @@ penalty and lateral shaping, IMM observation). Both are evaluated on the same
 1,024 fresh episodes through the core env: SB3's deterministic actor (its
 64x64 tanh MLP, the mean action clipped to the box) is copied into a JAX
 function for that. Wall time is the whole process for ours (`python
-train.py`, warm compilation cache, and cold), and learn() for SB3 with
+train.py`, warm compilation cache (median of three), and cold), and learn() for SB3 with
 torch.set_num_threads(1) (not slower than 2 here). Saves
 benchmarks/results/bench_vs_sb3.json.
 """
@@ -18,6 +18,7 @@ benchmarks/results/bench_vs_sb3.json.
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -88,28 +89,31 @@ def main(argv=None) -> None:
     key = jax.random.PRNGKey(10_000 + args.seed)
 
     # ours: the whole process, cold (empty cache) then warm
-    ours = {}
-    for label in ("cold", "warm"):
+    # (warm three times, the median: one process's wall time varies by ~15 % on this VM)
+    ours, warm_runs = {}, []
+    for label in ("cold", "warm", "warm", "warm"):
         r = train_process(["--num-envs", "1024", "--timesteps", str(args.timesteps), "--seed", str(args.seed)],
-                          work / f"ours-{label}", str(work / "cache"))
+                          work / f"ours-{label}{len(warm_runs)}", str(work / "cache"))
         ours[label] = {"process_wall_s": r["process_wall_s"], "summary": r["summary"]}
-        print(f"ours ({label}): {ours[label]['process_wall_s']:.1f} s, "
-              f"success {100 * ours[label]['summary']['success_rate']:.1f} %", flush=True)
-    ours_eval = evaluation.evaluate(load_run(work / "ours-warm").policy, params, key, args.episodes)
+        if label == "warm":
+            warm_runs.append(r["process_wall_s"])
+        print(f"ours ({label}): {r['process_wall_s']:.1f} s, success {100 * r['summary']['success_rate']:.1f} %",
+              flush=True)
+    ours_eval = evaluation.evaluate(load_run(work / "ours-warm2").policy, params, key, args.episodes)
 
     sb3 = sb3_run(env_kwargs, args.timesteps, args.seed)
     sb3_eval = evaluation.evaluate(jax_actor(sb3["weights"]), params, key, args.episodes)
     print(f"sb3: {sb3['wall_s']:.1f} s for {sb3['steps']:,} steps, success {100 * sb3_eval['success_rate']:.1f} %",
           flush=True)
 
-    warm = ours["warm"]["process_wall_s"]
+    warm = statistics.median(warm_runs)
     result = {
         "benchmark": "bench_vs_sb3", "command": "python benchmarks/bench_vs_sb3.py " + " ".join(argv or sys.argv[1:]),
         "machine": machine(), "env_params": env_kwargs, "episodes": args.episodes, "seed": args.seed,
         "sb3": {"wall_s": round(sb3["wall_s"], 1), "env_steps": sb3["steps"],
                 "steps_per_s": round(sb3["steps"] / sb3["wall_s"]), "success_rate": sb3_eval["success_rate"],
                 "reward_per_action": sb3_eval["reward_per_action"], "settings": "Table 2 (SB3 PPO defaults), 1 env"},
-        "ours": {"warm_process_s": warm, "cold_process_s": ours["cold"]["process_wall_s"],
+        "ours": {"warm_process_s": warm, "warm_process_runs_s": warm_runs, "cold_process_s": ours["cold"]["process_wall_s"],
                  "env_steps": ours["warm"]["summary"]["env_steps"],
                  "steps_per_s_whole_process": round(ours["warm"]["summary"]["env_steps"] / warm),
                  "success_rate": ours_eval["success_rate"], "reward_per_action": ours_eval["reward_per_action"],

@@ -164,7 +164,8 @@ class PPOLoop:
                                                  "anneal_env_steps": anneal_env_steps}}
             self._first = LazyProgram(programs, "init", self._first, described)
             self._reset = LazyProgram(programs, "reset", self._reset, described)
-            self._epoch = LazyProgram(programs, "epoch", self._epoch, described)
+            # the largest program loads in the background while init and reset run
+            self._epoch = LazyProgram(programs, "epoch", self._epoch, described, prefetch=True)
 
     # -- the state ------------------------------------------------------------------
 

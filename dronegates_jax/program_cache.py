@@ -58,16 +58,22 @@ def _environment_digest() -> str:
     return h.hexdigest()
 
 
-def program_key(name: str, description: dict[str, Any], args: tuple) -> str:
-    """The hex key of program ``name`` described by ``description`` (JSON-able)
-    and called with ``args``."""
-    leaves, tree = jax.tree.flatten(args)
-    signature = [(tuple(getattr(x, "shape", ())), str(getattr(x, "dtype", type(x).__name__)),
-                  str(getattr(x, "sharding", ""))) for x in leaves]
+def program_key(name: str, description: dict[str, Any]) -> str:
+    """The hex key of program ``name`` described by ``description`` (JSON-able)."""
     h = hashlib.sha256(_environment_digest().encode())
     h.update(json.dumps({"name": name, "description": description}, sort_keys=True, default=repr).encode())
-    h.update(repr(tree).encode() + repr(signature).encode())
     return h.hexdigest()[:40]
+
+
+def signature(args: tuple) -> str:
+    """The arguments' tree structure and each leaf's shape, dtype and sharding:
+    what a compiled program must be called with."""
+    leaves, tree = jax.tree.flatten(args)
+    return repr(tree) + repr([(tuple(getattr(x, "shape", ())), str(getattr(x, "dtype", type(x).__name__)),
+                               str(getattr(x, "sharding", ""))) for x in leaves])
+
+
+Loaded = tuple[str, jax.stages.Compiled]  # (the signature it was compiled for, the program)
 
 
 class ProgramCache:
@@ -76,38 +82,61 @@ class ProgramCache:
 
     ``compiled(name, fn, args, description)`` returns ``fn.lower(*args).compile()``
     (a ``jax.stages.Compiled``, called like ``fn``; it donates what ``fn``
-    donates), loaded from the directory when a program of the same key is there.
-    ``hits`` and ``misses`` count what happened."""
+    donates), loaded from the directory when the file of that name and
+    description holds a program for the same argument signature. The file
+    name is the key; the signature is stored inside and checked, so a program
+    can be loaded (``load``) before its arguments exist. ``hits`` and
+    ``misses`` count what happened."""
 
     def __init__(self, directory: str | Path | None):
         self.directory = Path(directory) if directory is not None else None
         self.hits = 0
         self.misses = 0
 
-    def compiled(self, name: str, fn, args: tuple, description: dict[str, Any]) -> jax.stages.Compiled:
+    def path(self, name: str, description: dict[str, Any]) -> Path | None:
+        return self.directory / f"{name}-{program_key(name, description)}.bin" if self.directory else None
+
+    def load(self, name: str, description: dict[str, Any]) -> Loaded | None:
+        """The stored program and its signature, or None when there is none
+        usable (missing, unreadable, or from an incompatible build)."""
+        path = self.path(name, description)
+        if path is None or not path.exists():
+            return None
+        from jax.experimental import serialize_executable
+
+        try:
+            sig, device_ids, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+            by_id = {d.id: d for d in jax.devices()}
+            # the devices it was compiled for, in order (by default all of the
+            # process's devices, which fails for a one-device program on two)
+            return sig, serialize_executable.deserialize_and_load(
+                payload, in_tree, out_tree, execution_devices=[by_id[i] for i in device_ids])
+        except Exception:  # whatever the bytes are, the answer is: compile it again
+            return None
+
+    def compiled(self, name: str, fn, args: tuple, description: dict[str, Any],
+                 loaded: Loaded | None | bool = True) -> jax.stages.Compiled:
+        """``loaded``: what ``load`` already returned (None: nothing stored);
+        True (the default) loads here."""
+        if loaded is True:
+            loaded = self.load(name, description)
+        sig = signature(args)
+        if loaded is not None and loaded[0] == sig:
+            self.hits += 1
+            return loaded[1]
+        self.misses += 1
         if self.directory is None:
-            self.misses += 1
             return fn.lower(*args).compile()
         from jax.experimental import serialize_executable
 
-        path = self.directory / f"{name}-{program_key(name, description, args)}.bin"
-        if path.exists():
-            try:
-                payload, in_tree, out_tree = pickle.loads(path.read_bytes())
-                program = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
-                self.hits += 1
-                return program
-            except Exception:  # unreadable or from an incompatible build: compile it again
-                pass
-        self.misses += 1
-        lowered = fn.lower(*args)
-        program = _compile_bypassing_persistent_cache(lowered)
+        program = _compile_bypassing_persistent_cache(fn.lower(*args))
         try:
             payload, in_tree, out_tree = serialize_executable.serialize(program)
         except (ValueError, NotImplementedError):  # e.g. a program with closed-over constants
             return program
         self.directory.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, pickle.dumps((payload, in_tree, out_tree)))
+        device_ids = [d.id for d in program.runtime_executable().local_devices()]
+        atomic_write_bytes(self.path(name, description), pickle.dumps((sig, device_ids, payload, in_tree, out_tree)))
         return program
 
 
@@ -130,18 +159,34 @@ def _compile_bypassing_persistent_cache(lowered) -> jax.stages.Compiled:
 
 
 class LazyProgram:
-    """``fn`` compiled through ``cache`` at its first call (from that call's
-    arguments), then called compiled; every later call must have the same
-    shapes. ``fn`` is a jitted or pmapped function."""
+    """``fn`` (jitted or pmapped) compiled through ``cache`` at its first call,
+    for that call's arguments, then called compiled; later calls must have the
+    same shapes. With ``prefetch`` a stored program starts loading at once, in
+    a background thread (the load runs in XLA, mostly outside the GIL), so it
+    is ready by the first call while the caller does other work."""
 
-    def __init__(self, cache: ProgramCache, name: str, fn, description: dict[str, Any]):
+    def __init__(self, cache: ProgramCache, name: str, fn, description: dict[str, Any], prefetch: bool = False):
         self.cache, self.name, self.fn, self.description = cache, name, fn, description
         self._program: Callable | None = None
+        self._loaded: Loaded | None | bool = True  # True: not looked for yet
+        self._thread = None
+        if prefetch and cache.directory is not None:
+            import threading
+
+            self._thread = threading.Thread(target=self._prefetch, name=f"load {name}", daemon=True)
+            self._thread.start()
+
+    def _prefetch(self) -> None:
+        self._loaded = self.cache.load(self.name, self.description)
 
     def prepare(self, *args) -> None:
         """Compiles (or loads) the program for ``args`` now, without running it."""
         if self._program is None:
-            self._program = self.cache.compiled(self.name, self.fn, args, self.description)
+            if self._thread is not None:
+                self._thread.join()
+                self._thread = None
+            self._program = self.cache.compiled(self.name, self.fn, args, self.description, loaded=self._loaded)
+            self._loaded = None
 
     def __call__(self, *args):
         self.prepare(*args)

@@ -171,10 +171,12 @@ def collect_evaluation(chunks: list, num_episodes: int) -> dict:
     return summarize(merged)
 
 
-def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, programs: ProgramCache | None = None):
+def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, programs: ProgramCache | None = None,
+                   env_params: EnvParams | None = None):
     """jitted (params, env_params, key) -> per-episode results of ``num_episodes``
     fresh episodes (see evaluation.rollout); compiled once for all checkpoints
-    (through ``programs`` when given: loaded, not traced, by a later run)."""
+    (through ``programs`` when given: loaded, not traced, by a later run; its
+    file is told apart by ``env_params``, the values it will be called with)."""
     from dronegates_jax.evaluation import rollout
 
     apply = make_apply_fn(spec)
@@ -184,7 +186,9 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, progra
         return rollout(functools.partial(apply, params), env_params, key, num_episodes, horizon, pred_error=False)
 
     return LazyProgram(programs or ProgramCache(None), "evaluator", run,
-                       {"spec": _jsonable(spec), "episodes": num_episodes, "horizon": horizon})
+                       {"spec": _jsonable(spec), "episodes": num_episodes, "horizon": horizon,
+                        "env_params": env_params_to_json(env_params) if env_params is not None else None},
+                       prefetch=True)
 
 
 def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
@@ -356,7 +360,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     # Progress comes from fresh evaluation episodes at every epoch boundary
     # (not from Brax's per-step training-metrics callback: a host callback
     # makes the training program uncacheable and syncs the host every step).
-    probe = make_evaluator(spec, PROBE_EPISODES, horizon, programs)
+    probe = make_evaluator(spec, PROBE_EPISODES, horizon, programs, env_params)
     probe_key = jax.random.PRNGKey(20_000 + config.seed)
 
     def checkpoint(host_state, probe_result):

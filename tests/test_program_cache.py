@@ -9,8 +9,9 @@ import textwrap
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from dronegates_jax.program_cache import LazyProgram, ProgramCache, program_key
+from dronegates_jax.program_cache import LazyProgram, ProgramCache, program_key, signature
 
 
 @jax.jit
@@ -41,14 +42,21 @@ def test_a_loaded_program_computes_what_the_jitted_function_does(tmp_path):
     assert same(compiled(*ARGS), expect) and same(loaded(*ARGS), expect)
 
 
-def test_what_changes_the_program_changes_the_key():
-    base = program_key("f", {"a": 1}, ARGS)
-    assert program_key("f", {"a": 1}, ARGS) == base
-    assert program_key("g", {"a": 1}, ARGS) != base
-    assert program_key("f", {"a": 2}, ARGS) != base
-    assert program_key("f", {"a": 1}, (ARGS[0][:2], ARGS[1])) != base  # a shape
-    assert program_key("f", {"a": 1}, (ARGS[0].astype(jnp.int32), ARGS[1])) != base  # a dtype
-    assert program_key("f", {"a": 1}, ({"x": ARGS[0]}, ARGS[1])) != base  # the tree
+def test_what_changes_the_program_changes_the_key_or_the_signature(tmp_path):
+    base = program_key("f", {"a": 1})
+    assert program_key("f", {"a": 1}) == base
+    assert program_key("g", {"a": 1}) != base and program_key("f", {"a": 2}) != base
+    sig = signature(ARGS)
+    assert signature((ARGS[0][:2], ARGS[1])) != sig  # a shape
+    assert signature((ARGS[0].astype(jnp.int32), ARGS[1])) != sig  # a dtype
+    assert signature(({"x": ARGS[0]}, ARGS[1])) != sig  # the tree
+    # the same name and description called differently: compiled for the new
+    # arguments (not the stored program), and stored in its place
+    ProgramCache(tmp_path).compiled("f", f, ARGS, {})
+    other = (ARGS[0][:2], ARGS[1])
+    cache = ProgramCache(tmp_path)
+    assert same(cache.compiled("f", f, other, {})(*other), f(*other)) and (cache.hits, cache.misses) == (0, 1)
+    assert ProgramCache(tmp_path).load("f", {})[0] == signature(other)
 
 
 def test_an_unreadable_file_is_compiled_again_and_replaced(tmp_path):
@@ -60,12 +68,16 @@ def test_an_unreadable_file_is_compiled_again_and_replaced(tmp_path):
     assert ProgramCache(tmp_path).compiled("f", f, ARGS, {}) is not None and path.read_bytes() != b"not a program"
 
 
-def test_lazy_program_compiles_once_at_the_first_call(tmp_path):
+@pytest.mark.parametrize("prefetch", [False, True])
+def test_lazy_program_compiles_once_then_loads(tmp_path, prefetch):
     cache = ProgramCache(tmp_path)
-    lazy = LazyProgram(cache, "f", f, {})
+    lazy = LazyProgram(cache, "f", f, {}, prefetch=prefetch)
     assert cache.misses == 0
     assert same(lazy(*ARGS), f(*ARGS)) and same(lazy(*ARGS), f(*ARGS))
     assert (cache.hits, cache.misses) == (0, 1)
+    later = ProgramCache(tmp_path)
+    loaded = LazyProgram(later, "f", f, {}, prefetch=prefetch)
+    assert same(loaded(*ARGS), f(*ARGS)) and (later.hits, later.misses) == (1, 0)
 
 
 SCRIPT = textwrap.dedent("""
@@ -86,17 +98,22 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path):
-    """The failure this guards against: an executable JAX fetched from its
-    persistent cache serialises without its kernels, and the copy loaded by
-    the next process fails to run. ProgramCache compiles its own."""
+@pytest.mark.parametrize("devices", [1, 2])
+def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, devices):
+    """The failures this guards against: an executable JAX fetched from its
+    persistent cache serialises without its kernels, so the copy loaded by the
+    next process fails to run (ProgramCache compiles its own); and a
+    one-device program loaded by a process with two devices is bound to both
+    unless told which it was compiled for."""
+    import os
     from pathlib import Path
 
     script = SCRIPT.format(tests=str(Path(__file__).parent), xla=str(tmp_path / "xla"),
                            programs=str(tmp_path / "programs"))
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
     lines = []
     for _ in range(3):  # 1: compiles; 2 and 3: load, with the persistent cache warm
-        res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+        res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
         assert res.returncode == 0, res.stderr[-2000:]
         lines.append(res.stdout.split()[-3:])
     assert lines == [["0", "1", "True"], ["1", "0", "True"], ["1", "0", "True"]]
