@@ -113,8 +113,8 @@ class PPOLoop:
     linearly from ``learning_rate`` to 0 at ``anneal_env_steps`` env steps (the
     run's planned length; it stays 0 beyond).
 
-    With ``programs`` (a ProgramCache) the reset and the epoch are compiled
-    through it at their first call, so a later process with the same settings
+    With ``programs`` (a ProgramCache) the initialisation, the reset and the
+    epoch are compiled through it at their first call, so a later process with the same settings
     loads them instead of tracing them; ``description`` then says what the env
     and the network factory bake in (JSON-able: the preset and env parameters),
     the loop adds its own settings."""
@@ -206,7 +206,8 @@ class PPOLoop:
 
     @staticmethod
     def params(state: LoopState):
-        """(normaliser, policy, value) of device 0, as ppo.train returns them."""
+        """(normaliser, policy, value) of device 0, as ppo.train returns them
+        (host arrays; ``state`` may also be a ``jax.device_get`` copy)."""
         t = _unreplicate(state.training)
         return t.normalizer_params, t.params.policy, t.params.value
 

@@ -2,31 +2,45 @@
 
 JAX's persistent compilation cache saves XLA's compile, not the work before
 it: every process still traces the Python code into a jaxpr and lowers it to
-StableHLO to compute the cache key, which for the PPO epoch, the env reset and
-the evaluator is ~5 s of a 15 s run on 2 CPU cores. ``ProgramCache`` stores the
-compiled executable itself (``jax.experimental.serialize_executable``) under a
-key of everything that determines it, and loads it back without tracing.
+StableHLO to compute the cache key, which for the PPO epoch, the env reset,
+the initialisation and the evaluator is ~5 s of a 15 s run on 2 CPU cores.
+``ProgramCache`` stores the compiled executable itself
+(``jax.experimental.serialize_executable``) and loads it back without tracing.
 
-The key hashes: the caller's description of the program (the resolved preset,
-env parameters and batch geometry: what the Python closure bakes in), the
-arguments' tree structure, shapes, dtypes and shardings, the source of every
-module of this package, the versions of jax, jaxlib, brax, flax, optax, chex
-and numpy, JAX's configuration, XLA_FLAGS, and the devices. Change any of them
-and the program is compiled afresh. A file that cannot be read or loaded is
-compiled again and rewritten (atomically), never trusted.
+A program's file is named by its name, an environment digest (the source of
+every module of this package, the versions of jax, jaxlib, brax, flax, optax,
+chex and numpy, JAX's configuration, XLA_FLAGS, the CPU's model and flags,
+the devices and the process's place among processes) and the caller's
+description of it (the resolved preset, env parameters and batch geometry:
+what the Python closure bakes in). The file holds the argument signature (tree
+structure, shapes, dtypes, shardings) and the devices it was compiled for,
+checked before it is used, and a SHA-256 of the executable, checked before
+it is loaded. Change any of them and the program is compiled afresh; files of
+the same name from another environment (an older version of the code) are
+then deleted. A file that cannot be read, fails its checksum or does not load
+is compiled again and rewritten (atomically). Writing is best effort: a cache
+directory that cannot be written costs the next run its speed, never this
+run its result (a warning says so).
 
 The stored executable is pickled, as JAX's serialize_executable makes it: like
 JAX's own cache (compiled machine code), a cache directory is trusted; never
 point one at files from elsewhere. Run folders never hold pickles.
+
+Caveat: an executable JAX fetched from its own persistent cache serialises
+without its kernels (jax 0.9.2), so ProgramCache compiles with that cache off;
+a process that already compiled the same program through JAX's cache could
+still be handed that executable from JAX's in-memory memo. train() never
+compiles its four programs any other way.
 """
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
 import pickle
+import platform
+import warnings
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
@@ -36,12 +50,13 @@ import jax
 from dronegates_jax.io import atomic_write_bytes
 
 _VERSIONED = ("jax", "jaxlib", "brax", "flax", "optax", "chex", "numpy")
+# JAX options that change what is compiled; the cache's own and logging options do not
+_CONFIG_IGNORED = ("compilation_cache", "persistent_cache", "log_compiles", "explain_cache_misses")
 
 
-@functools.cache
-def _environment_digest() -> str:
+def environment_digest() -> str:
     """What every program's key shares: this package's source, library
-    versions, JAX's configuration, XLA_FLAGS and the devices."""
+    versions, JAX's configuration, XLA_FLAGS, the CPU and the devices."""
     h = hashlib.sha256()
     for path in sorted(Path(__file__).parent.glob("*.py")):
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
@@ -52,25 +67,43 @@ def _environment_digest() -> str:
         except metadata.PackageNotFoundError:
             versions[name] = None
     h.update(json.dumps(versions, sort_keys=True).encode())
-    h.update(json.dumps({k: repr(v) for k, v in jax.config.values.items()}, sort_keys=True).encode())
+    config = {k: repr(v) for k, v in jax.config.values.items() if not any(s in k for s in _CONFIG_IGNORED)}
+    h.update(json.dumps(config, sort_keys=True).encode())
     h.update(os.environ.get("XLA_FLAGS", "").encode())
-    h.update(repr([(d.platform, d.device_kind, d.id) for d in jax.devices()]).encode())
+    # XLA:CPU compiles for this CPU's instruction set: a cache shared with
+    # another machine must not hand it code it cannot run
+    h.update((platform.machine() + _cpu_flags()).encode())
+    devices = jax.devices()
+    h.update(repr([(d.platform, d.device_kind, d.id, d.process_index) for d in devices]).encode())
+    h.update(repr((devices[0].client.platform_version, jax.process_index(), jax.process_count())).encode())
     return h.hexdigest()
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("model name", "flags")):
+                    return line
+    except OSError:
+        pass
+    return platform.processor()
 
 
 def program_key(name: str, description: dict[str, Any]) -> str:
     """The hex key of program ``name`` described by ``description`` (JSON-able)."""
-    h = hashlib.sha256(_environment_digest().encode())
-    h.update(json.dumps({"name": name, "description": description}, sort_keys=True, default=repr).encode())
-    return h.hexdigest()[:40]
+    h = hashlib.sha256(json.dumps({"name": name, "description": description}, sort_keys=True,
+                                  default=repr).encode())
+    return h.hexdigest()[:32]
 
 
 def signature(args: tuple) -> str:
-    """The arguments' tree structure and each leaf's shape, dtype and sharding:
-    what a compiled program must be called with."""
+    """The arguments' tree structure and each leaf's shape, dtype, weak type
+    and sharding: what a compiled program must be called with."""
     leaves, tree = jax.tree.flatten(args)
     return repr(tree) + repr([(tuple(getattr(x, "shape", ())), str(getattr(x, "dtype", type(x).__name__)),
-                               str(getattr(x, "sharding", ""))) for x in leaves])
+                               bool(getattr(x, "weak_type", False)), str(getattr(x, "sharding", "")))
+                              for x in leaves])
 
 
 Loaded = tuple[str, jax.stages.Compiled]  # (the signature it was compiled for, the program)
@@ -83,35 +116,42 @@ class ProgramCache:
     ``compiled(name, fn, args, description)`` returns ``fn.lower(*args).compile()``
     (a ``jax.stages.Compiled``, called like ``fn``; it donates what ``fn``
     donates), loaded from the directory when the file of that name and
-    description holds a program for the same argument signature. The file
-    name is the key; the signature is stored inside and checked, so a program
-    can be loaded (``load``) before its arguments exist. ``hits`` and
-    ``misses`` count what happened."""
+    description holds a program for the same argument signature. The
+    signature is stored inside and checked, so a program can be loaded
+    (``load``) before its arguments exist. ``hits`` and ``misses`` count what
+    happened."""
 
     def __init__(self, directory: str | Path | None):
         self.directory = Path(directory) if directory is not None else None
         self.hits = 0
         self.misses = 0
+        # here, on the caller's thread: a prefetch thread must not compute it
+        # while a compile has JAX's cache option switched
+        self._digest = environment_digest()[:16] if self.directory is not None else ""
 
     def path(self, name: str, description: dict[str, Any]) -> Path | None:
-        return self.directory / f"{name}-{program_key(name, description)}.bin" if self.directory else None
+        if self.directory is None:
+            return None
+        return self.directory / f"{name}-{self._digest}-{program_key(name, description)}.bin"
 
     def load(self, name: str, description: dict[str, Any]) -> Loaded | None:
         """The stored program and its signature, or None when there is none
-        usable (missing, unreadable, or from an incompatible build)."""
-        path = self.path(name, description)
-        if path is None or not path.exists():
-            return None
-        from jax.experimental import serialize_executable
-
+        usable (missing, unreadable, corrupted, or from an incompatible build)."""
         try:
-            sig, device_ids, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+            path = self.path(name, description)
+            if path is None or not path.exists():
+                return None
+            from jax.experimental import serialize_executable
+
+            sig, device_ids, digest, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+            if hashlib.sha256(payload).hexdigest() != digest:
+                return None
             by_id = {d.id: d for d in jax.devices()}
             # the devices it was compiled for, in order (by default all of the
             # process's devices, which fails for a one-device program on two)
             return sig, serialize_executable.deserialize_and_load(
                 payload, in_tree, out_tree, execution_devices=[by_id[i] for i in device_ids])
-        except Exception:  # whatever the bytes are, the answer is: compile it again
+        except Exception:  # whatever went wrong, the answer is: compile it again
             return None
 
     def compiled(self, name: str, fn, args: tuple, description: dict[str, Any],
@@ -127,17 +167,31 @@ class ProgramCache:
         self.misses += 1
         if self.directory is None:
             return fn.lower(*args).compile()
+        program = _compile_bypassing_persistent_cache(fn.lower(*args))
+        try:
+            self._store(name, description, sig, program)
+        except Exception as err:  # e.g. a read-only or full disk: this run goes on
+            warnings.warn(f"program cache: could not store {name} in {self.directory} ({err}); "
+                          "the next run will compile it again", stacklevel=2)
+        return program
+
+    def _store(self, name: str, description: dict[str, Any], sig: str, program: jax.stages.Compiled) -> None:
         from jax.experimental import serialize_executable
 
-        program = _compile_bypassing_persistent_cache(fn.lower(*args))
         try:
             payload, in_tree, out_tree = serialize_executable.serialize(program)
         except (ValueError, NotImplementedError):  # e.g. a program with closed-over constants
-            return program
-        self.directory.mkdir(parents=True, exist_ok=True)
+            return
         device_ids = [d.id for d in program.runtime_executable().local_devices()]
-        atomic_write_bytes(self.path(name, description), pickle.dumps((sig, device_ids, payload, in_tree, out_tree)))
-        return program
+        path = self.path(name, description)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(path, pickle.dumps((sig, device_ids, hashlib.sha256(payload).hexdigest(), payload,
+                                               in_tree, out_tree)))
+        # the same program from another environment (older code or libraries)
+        # will not load again here: drop it, so the cache does not grow
+        for stale in path.parent.glob(f"{name}-*.bin"):
+            if not stale.name.startswith(f"{name}-{self._digest}-"):
+                stale.unlink(missing_ok=True)
 
 
 def _compile_bypassing_persistent_cache(lowered) -> jax.stages.Compiled:
@@ -161,9 +215,10 @@ def _compile_bypassing_persistent_cache(lowered) -> jax.stages.Compiled:
 class LazyProgram:
     """``fn`` (jitted or pmapped) compiled through ``cache`` at its first call,
     for that call's arguments, then called compiled; later calls must have the
-    same shapes. With ``prefetch`` a stored program starts loading at once, in
-    a background thread (the load runs in XLA, mostly outside the GIL), so it
-    is ready by the first call while the caller does other work."""
+    same argument shapes (unlike a jitted function, it does not retrace). With
+    ``prefetch`` a stored program starts loading at once, in a background
+    thread (the load runs in XLA, mostly outside the GIL), so it is ready by
+    the first call while the caller does other work."""
 
     def __init__(self, cache: ProgramCache, name: str, fn, description: dict[str, Any], prefetch: bool = False):
         self.cache, self.name, self.fn, self.description = cache, name, fn, description
@@ -173,11 +228,13 @@ class LazyProgram:
         if prefetch and cache.directory is not None:
             import threading
 
-            self._thread = threading.Thread(target=self._prefetch, name=f"load {name}", daemon=True)
+            # not a daemon: an exit while it loads waits for it (< 1 s) rather
+            # than tearing XLA down under it
+            self._thread = threading.Thread(target=self._prefetch, name=f"load {name}")
             self._thread.start()
 
     def _prefetch(self) -> None:
-        self._loaded = self.cache.load(self.name, self.description)
+        self._loaded = self.cache.load(self.name, self.description)  # never raises
 
     def prepare(self, *args) -> None:
         """Compiles (or loads) the program for ``args`` now, without running it."""

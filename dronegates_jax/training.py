@@ -173,9 +173,10 @@ def collect_evaluation(chunks: list, num_episodes: int) -> dict:
 
 def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, programs: ProgramCache | None = None,
                    env_params: EnvParams | None = None):
-    """jitted (params, env_params, key) -> per-episode results of ``num_episodes``
-    fresh episodes (see evaluation.rollout); compiled once for all checkpoints
-    (through ``programs`` when given: loaded, not traced, by a later run; its
+    """(params, env_params, key) -> per-episode results of ``num_episodes`` fresh
+    episodes (see evaluation.rollout), compiled once, at the first call, for
+    that call's shapes (a LazyProgram: later calls must match them); through
+    ``programs`` when given, so a later run loads it instead of tracing it (its
     file is told apart by ``env_params``, the values it will be called with)."""
     from dronegates_jax.evaluation import rollout
 
@@ -204,7 +205,8 @@ PROGRAM_DIR = "programs"  # ProgramCache's executables, inside the compilation c
 def enable_compile_cache(path: str | Path | None = None) -> Path | None:
     """Turns on JAX's persistent compilation cache (a second run of the same
     shapes loads instead of compiling). ``path`` None uses $DRONEGATES_JAX_CACHE
-    or ~/.cache/dronegates_jax/xla; the value "off" disables it."""
+    or ~/.cache/dronegates_jax/xla; the value "off" disables it. train() keeps
+    its program cache in <cache>/programs (none when "off")."""
     import os
 
     choice = str(path) if path is not None else os.environ.get("DRONEGATES_JAX_CACHE", str(DEFAULT_CACHE))
@@ -368,13 +370,12 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         while the next epoch runs; ``probe_result`` is its evaluation, dispatched."""
         step = loop.env_steps(host_state)
         params = loop.params(host_state)
+        res = {k: np.asarray(v) for k, v in probe_result.items()}  # waits for the probe first: then only writes
         data = params_to_bytes(params)
         atomic_write_bytes(out / POLICY_FILE, data)
-        state["checkpoint_step"] = step
         while state["snap_steps"] and step >= state["snap_steps"][0]:
             state["snap_steps"].pop(0)
             atomic_write_bytes(out / SNAPSHOT_DIR / f"step_{step:09d}.msgpack", data)
-        res = {k: np.asarray(v) for k, v in probe_result.items()}
         wall = time.perf_counter() - t_start
         row = {"env_steps": step, "wall_seconds": round(wall, 3),
                "episode_reward": float(res["return"].mean()), "episode_reward_std": float(res["return"].std()),
@@ -385,6 +386,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         _write_metrics(out / METRICS_FILE, rows)
         # last: a resume starts from this state, so every step it counts has its metrics row
         atomic_write_bytes(out / TRAINER_FILE, loop.to_bytes(host_state))
+        state["checkpoint_step"] = step
         if writer is not None:
             for name in ("episode_reward", "episode_length", "success_rate", "gates_passed", "steps_per_s"):
                 writer.add_scalar(f"eval/{name}", row[name], step)
@@ -426,6 +428,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         t_eval = time.perf_counter()
         pending = dispatch_evaluation(probe, params, env_params, jax.random.PRNGKey(10_000 + config.seed),
                                       config.eval_episodes)
+        eval_seconds = time.perf_counter() - t_eval
     if rows:
         from dronegates_jax import plots
 
@@ -435,8 +438,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         write_json(out / SUMMARY_FILE, summary)
         raise KeyboardInterrupt
     summary["env_steps"] = total
+    t_eval = time.perf_counter()
     summary.update(collect_evaluation(pending, config.eval_episodes))
-    summary["eval_seconds"] = round(time.perf_counter() - t_eval, 2)
+    summary["eval_seconds"] = round(eval_seconds + time.perf_counter() - t_eval, 2)  # less the curve drawn between
     summary["steps_per_s"] = round(planned / max(train_seconds, 1e-9))
     summary["compile_seconds"] = round(timer.seconds, 2)
     # the reset, init, epoch and evaluator programs: loaded from the program cache or compiled

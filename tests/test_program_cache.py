@@ -69,31 +69,75 @@ def test_an_unreadable_file_is_compiled_again_and_replaced(tmp_path):
 
 
 @pytest.mark.parametrize("prefetch", [False, True])
-def test_lazy_program_compiles_once_then_loads(tmp_path, prefetch):
+def test_lazy_program_compiles_once_then_loads(tmp_path, prefetch, monkeypatch):
+    import threading
+
     cache = ProgramCache(tmp_path)
     lazy = LazyProgram(cache, "f", f, {}, prefetch=prefetch)
     assert cache.misses == 0
     assert same(lazy(*ARGS), f(*ARGS)) and same(lazy(*ARGS), f(*ARGS))
     assert (cache.hits, cache.misses) == (0, 1)
+    loaders = []
+    original = ProgramCache.load
+
+    def load(self, *a):
+        loaders.append(threading.current_thread() is threading.main_thread())
+        return original(self, *a)
+
+    monkeypatch.setattr(ProgramCache, "load", load)
     later = ProgramCache(tmp_path)
     loaded = LazyProgram(later, "f", f, {}, prefetch=prefetch)
     assert same(loaded(*ARGS), f(*ARGS)) and (later.hits, later.misses) == (1, 0)
+    assert loaders == [not prefetch]  # loaded once, in the background when prefetching
+
+
+def test_a_tampered_executable_fails_its_checksum_and_is_compiled_again(tmp_path):
+    import pickle
+
+    ProgramCache(tmp_path).compiled("f", f, ARGS, {})
+    (path,) = tmp_path.glob("f-*.bin")
+    fields = list(pickle.loads(path.read_bytes()))
+    fields[3] = fields[3][:-8] + b"\x00" * 8  # the executable's bytes, its digest unchanged
+    path.write_bytes(pickle.dumps(tuple(fields)))
+    cache = ProgramCache(tmp_path)
+    assert cache.load("f", {}) is None
+    assert same(cache.compiled("f", f, ARGS, {})(*ARGS), f(*ARGS)) and cache.misses == 1
+
+
+def test_programs_of_another_environment_are_dropped_and_write_failures_only_warn(tmp_path):
+    stale = tmp_path / "f-0123456789abcdef-feedface.bin"  # the same program from older code
+    stale.write_bytes(b"old")
+    other = tmp_path / "g-0123456789abcdef-feedface.bin"  # another program: kept
+    other.write_bytes(b"old")
+    ProgramCache(tmp_path).compiled("f", f, ARGS, {})
+    assert not stale.exists() and other.exists() and len(list(tmp_path.glob("f-*.bin"))) == 1
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a directory")
+    cache = ProgramCache(blocked / "programs")
+    with pytest.warns(UserWarning, match="could not store f"):
+        program = cache.compiled("f", f, ARGS, {})
+    assert same(program(*ARGS), f(*ARGS))
 
 
 SCRIPT = textwrap.dedent("""
     import sys, jax, jax.numpy as jnp, numpy as np
     sys.path.insert(0, {tests!r})
     from test_program_cache import f, ARGS
+    n = jax.device_count()
+    g = jax.pmap(lambda x: jnp.tanh(x) * 2 + x.sum(), axis_name="i")
+    xs = jnp.arange(3.0 * n).reshape(n, 3)
     from dronegates_jax.program_cache import ProgramCache
     jax.config.update("jax_compilation_cache_dir", {xla!r})
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     f(*ARGS)  # JAX's persistent cache now holds (or already held) f
     jax.clear_caches()
+    g(xs)
+    jax.clear_caches()
     cache = ProgramCache({programs!r})
-    out = cache.compiled("f", f, ARGS, {{}})(*ARGS)
+    outs = [cache.compiled("f", f, ARGS, {{}})(*ARGS), cache.compiled("g", g, (xs,), {{}})(xs)]
     ok = all(np.array_equal(np.asarray(a), np.asarray(b))
-             for a, b in zip(jax.tree.leaves(out), jax.tree.leaves(f(*ARGS))))
+             for a, b in zip(jax.tree.leaves(outs), jax.tree.leaves([f(*ARGS), g(xs)])))
     print(cache.hits, cache.misses, ok)
 """)
 
@@ -104,7 +148,8 @@ def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, 
     persistent cache serialises without its kernels, so the copy loaded by the
     next process fails to run (ProgramCache compiles its own); and a
     one-device program loaded by a process with two devices is bound to both
-    unless told which it was compiled for."""
+    unless told which it was compiled for (f is jitted, g pmapped over every
+    device)."""
     import os
     from pathlib import Path
 
@@ -116,4 +161,4 @@ def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, 
         res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
         assert res.returncode == 0, res.stderr[-2000:]
         lines.append(res.stdout.split()[-3:])
-    assert lines == [["0", "1", "True"], ["1", "0", "True"], ["1", "0", "True"]]
+    assert lines == [["0", "2", "True"], ["2", "0", "True"], ["2", "0", "True"]]
