@@ -98,12 +98,13 @@ def program_key(name: str, description: dict[str, Any]) -> str:
 
 
 def signature(args: tuple) -> str:
-    """The arguments' tree structure and each leaf's shape, dtype, weak type
-    and sharding: what a compiled program must be called with."""
+    """The arguments' tree structure and each leaf's shape, dtype and sharding:
+    what a compiled program must be called with. Not weak types: a compiled
+    program takes either (a fresh env state has a weak-typed leaf, the same
+    state restored from a trainer state does not: one program serves both)."""
     leaves, tree = jax.tree.flatten(args)
     return repr(tree) + repr([(tuple(getattr(x, "shape", ())), str(getattr(x, "dtype", type(x).__name__)),
-                               bool(getattr(x, "weak_type", False)), str(getattr(x, "sharding", "")))
-                              for x in leaves])
+                               str(getattr(x, "sharding", ""))) for x in leaves])
 
 
 Loaded = tuple[str, jax.stages.Compiled]  # (the signature it was compiled for, the program)

@@ -59,6 +59,18 @@ def test_what_changes_the_program_changes_the_key_or_the_signature(tmp_path):
     assert ProgramCache(tmp_path).load("f", {})[0] == signature(other)
 
 
+def test_weak_and_strong_types_share_one_program(tmp_path):
+    """A fresh env state has a weak-typed leaf that the same state restored from
+    a trainer state has not: a resumed run must load the fresh run's epoch."""
+    weak, strong = jnp.full((3, 4), 0.5), jnp.asarray(np.full((3, 4), 0.5, np.float32))
+    assert weak.weak_type and not strong.weak_type
+    assert signature((weak, ARGS[1])) == signature((strong, ARGS[1]))
+    ProgramCache(tmp_path).compiled("f", f, (weak, ARGS[1]), {})
+    cache = ProgramCache(tmp_path)
+    program = cache.compiled("f", f, (strong, ARGS[1]), {})
+    assert cache.hits == 1 and same(program(strong, ARGS[1]), f(strong, ARGS[1]))
+
+
 def test_an_unreadable_file_is_compiled_again_and_replaced(tmp_path):
     ProgramCache(tmp_path).compiled("f", f, ARGS, {})
     (path,) = tmp_path.glob("f-*.bin")
