@@ -41,16 +41,27 @@ with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
     from brax.training.acme import running_statistics, specs
     from brax.training.agents.ppo import losses as ppo_losses
     from brax.training.agents.ppo import networks as ppo_networks
-    from brax.training.agents.ppo.train import TrainingState
 
 AXIS = "i"  # the pmap axis Brax's trainer uses
 LEARNING_RATE_SCHEDULES = ("constant", "linear")
 
 
 @flax.struct.dataclass
+class TrainingState:
+    """Brax ppo.train's ``TrainingState``, field for field (the same pytree and
+    state dict). Defined here because importing Brax's module imports its
+    checkpointing (orbax), a quarter of a second of every run."""
+
+    optimizer_state: optax.OptState
+    params: ppo_losses.PPONetworkParams
+    normalizer_params: running_statistics.RunningStatisticsState
+    env_steps: types.UInt64
+
+
+@flax.struct.dataclass
 class LoopState:
     """Everything a PPO run needs to continue: optimiser state, parameters,
-    normaliser and env-step count (``training``, Brax's TrainingState, one copy
+    normaliser and env-step count (``training``, a TrainingState, one copy
     per device), the environments mid-episode (``env_state``, (D, N/D, ...))
     and the key of the next epoch (``key``, (2,) uint32, on the host)."""
 
@@ -117,11 +128,13 @@ class PPOLoop:
     epoch are compiled through it at their first call, so a later process with the same settings
     loads them instead of tracing them; ``description`` then says what the env
     and the network factory bake in (JSON-able: the preset and env parameters),
-    the loop adds its own settings."""
+    the loop adds its own settings; ``compiler_options`` (XLA's, with
+    ``programs`` only) are used for the initialisation's compile."""
 
     def __init__(self, env: envs.Env, settings: PPOSettings, network_factory: Callable, num_envs: int,
                  devices: int, training_steps_per_epoch: int, anneal_env_steps: int | None = None,
-                 programs: ProgramCache | None = None, description: dict[str, Any] | None = None):
+                 programs: ProgramCache | None = None, description: dict[str, Any] | None = None,
+                 compiler_options: dict[str, Any] | None = None):
         s = settings
         if (s.batch_size * s.num_minibatches) % num_envs or num_envs % devices:
             raise ValueError(f"{num_envs} envs do not split into {s.num_minibatches} minibatches of "
@@ -162,7 +175,10 @@ class PPOLoop:
             described = {**description, "loop": {**dataclasses.asdict(s), "num_envs": num_envs, "devices": devices,
                                                  "training_steps_per_epoch": self.training_steps_per_epoch,
                                                  "anneal_env_steps": anneal_env_steps}}
-            self._first = LazyProgram(programs, "init", self._first, described)
+            self._first = LazyProgram(programs, "init", self._first, described, compiler_options=compiler_options)
+            # XLA's defaults for the reset and the epoch: under those options
+            # the env's reset rounds differently, and the epoch runs ~10 %
+            # slower (benchmarks/bench_compile.py)
             self._reset = LazyProgram(programs, "reset", self._reset, described)
             # the largest program loads in the background while init and reset run
             self._epoch = LazyProgram(programs, "epoch", self._epoch, described, prefetch=True)

@@ -40,6 +40,7 @@ import json
 import os
 import pickle
 import platform
+import threading
 import warnings
 from importlib import metadata
 from pathlib import Path
@@ -135,11 +136,12 @@ class ProgramCache:
             return None
         return self.directory / f"{name}-{self._digest}-{program_key(name, description)}.bin"
 
-    def load(self, name: str, description: dict[str, Any]) -> Loaded | None:
+    def load(self, name: str, description: dict[str, Any], compiler_options: dict[str, Any] | None = None
+             ) -> Loaded | None:
         """The stored program and its signature, or None when there is none
         usable (missing, unreadable, corrupted, or from an incompatible build)."""
         try:
-            path = self.path(name, description)
+            path = self.path(name, _with_options(description, compiler_options))
             if path is None or not path.exists():
                 return None
             from jax.experimental import serialize_executable
@@ -156,21 +158,23 @@ class ProgramCache:
             return None
 
     def compiled(self, name: str, fn, args: tuple, description: dict[str, Any],
-                 loaded: Loaded | None | bool = True) -> jax.stages.Compiled:
+                 loaded: Loaded | None | bool = True, compiler_options: dict[str, Any] | None = None
+                 ) -> jax.stages.Compiled:
         """``loaded``: what ``load`` already returned (None: nothing stored);
-        True (the default) loads here."""
+        True (the default) loads here. ``compiler_options``: XLA options for
+        this program's compile (``Lowered.compile``'s), part of its key."""
         if loaded is True:
-            loaded = self.load(name, description)
+            loaded = self.load(name, description, compiler_options)
         sig = signature(args)
         if loaded is not None and loaded[0] == sig:
             self.hits += 1
             return loaded[1]
         self.misses += 1
         if self.directory is None:
-            return fn.lower(*args).compile()
-        program = _compile_bypassing_persistent_cache(fn.lower(*args))
+            return fn.lower(*args).compile(compiler_options)
+        program = _compile_bypassing_persistent_cache(fn.lower(*args), compiler_options)
         try:
-            self._store(name, description, sig, program)
+            self._store(name, _with_options(description, compiler_options), sig, program)
         except Exception as err:  # e.g. a read-only or full disk: this run goes on
             warnings.warn(f"program cache: could not store {name} in {self.directory} ({err}); "
                           "the next run will compile it again", stacklevel=2)
@@ -195,7 +199,11 @@ class ProgramCache:
                 stale.unlink(missing_ok=True)
 
 
-def _compile_bypassing_persistent_cache(lowered) -> jax.stages.Compiled:
+def _with_options(description: dict[str, Any], compiler_options: dict[str, Any] | None) -> dict[str, Any]:
+    return {**description, "compiler_options": compiler_options} if compiler_options else description
+
+
+def _compile_bypassing_persistent_cache(lowered, compiler_options=None) -> jax.stages.Compiled:
     """``lowered.compile()`` by XLA itself: an executable fetched from JAX's
     persistent cache serialises without its kernels (jax 0.9.2: "Function ...
     not found" when the reloaded copy runs). JAX decides once per process
@@ -203,14 +211,20 @@ def _compile_bypassing_persistent_cache(lowered) -> jax.stages.Compiled:
     compile (public API), then on and reset again."""
     from jax.experimental.compilation_cache import compilation_cache
 
-    enabled = jax.config.values["jax_enable_compilation_cache"]
-    jax.config.update("jax_enable_compilation_cache", False)
-    compilation_cache.reset_cache()
-    try:
-        return lowered.compile()
-    finally:
-        jax.config.update("jax_enable_compilation_cache", enabled)
+    with _COMPILE_LOCK:  # one switch at a time: programs may compile in several threads
+        enabled = jax.config.values["jax_enable_compilation_cache"]
+        jax.config.update("jax_enable_compilation_cache", False)
         compilation_cache.reset_cache()
+        try:
+            return lowered.compile(compiler_options)
+        finally:
+            jax.config.update("jax_enable_compilation_cache", enabled)
+            compilation_cache.reset_cache()
+
+
+# XLA's compile already keeps both cores of a small machine busy, so compiles
+# one after the other lose nothing; tracing (Python) runs beside them.
+_COMPILE_LOCK = threading.Lock()
 
 
 class LazyProgram:
@@ -219,31 +233,70 @@ class LazyProgram:
     same argument shapes (unlike a jitted function, it does not retrace). With
     ``prefetch`` a stored program starts loading at once, in a background
     thread (the load runs in XLA, mostly outside the GIL), so it is ready by
-    the first call while the caller does other work."""
+    the first call while the caller does other work; ``prepare_in_background``
+    also traces and compiles it there. ``compiler_options``: XLA options for
+    its compile (see ``ProgramCache.compiled``)."""
 
-    def __init__(self, cache: ProgramCache, name: str, fn, description: dict[str, Any], prefetch: bool = False):
+    def __init__(self, cache: ProgramCache, name: str, fn, description: dict[str, Any], prefetch: bool = False,
+                 compiler_options: dict[str, Any] | None = None):
         self.cache, self.name, self.fn, self.description = cache, name, fn, description
+        self.compiler_options = compiler_options
         self._program: Callable | None = None
         self._loaded: Loaded | None | bool = True  # True: not looked for yet
         self._thread = None
+        self._error: BaseException | None = None
+        self._compiling = False  # prepare_in_background was called
         if prefetch and cache.directory is not None:
-            import threading
-
             # not a daemon: an exit while it loads waits for it (< 1 s) rather
             # than tearing XLA down under it
             self._thread = threading.Thread(target=self._prefetch, name=f"load {name}")
             self._thread.start()
 
     def _prefetch(self) -> None:
-        self._loaded = self.cache.load(self.name, self.description)  # never raises
+        self._loaded = self.cache.load(self.name, self.description, self.compiler_options)  # never raises
+
+    @property
+    def ready(self) -> bool:
+        """Compiled or loaded: a call now does not wait for XLA."""
+        return self._program is not None
+
+    def prepare_in_background(self, *args) -> None:
+        """Starts ``prepare(*args)`` in a background thread (not a daemon): the
+        tracing there runs while the caller's thread waits on XLA. The next
+        ``prepare`` or call waits for it (and raises what it raised)."""
+        if self._program is not None or self._compiling:
+            return
+        self._compiling = True
+        loading = self._thread  # the prefetch, if it is still loading
+
+        def run():
+            try:
+                if loading is not None:
+                    loading.join()
+                self._compile(*args)
+            except BaseException as err:  # raised again on the caller's thread
+                self._error = err
+
+        self._thread = threading.Thread(target=run, name=f"compile {self.name}")
+        self._thread.start()
+
+    def _join(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise err
 
     def prepare(self, *args) -> None:
         """Compiles (or loads) the program for ``args`` now, without running it."""
+        self._join()
+        self._compile(*args)
+
+    def _compile(self, *args) -> None:
         if self._program is None:
-            if self._thread is not None:
-                self._thread.join()
-                self._thread = None
-            self._program = self.cache.compiled(self.name, self.fn, args, self.description, loaded=self._loaded)
+            self._program = self.cache.compiled(self.name, self.fn, args, self.description, loaded=self._loaded,
+                                                compiler_options=self.compiler_options)
             self._loaded = None
 
     def __call__(self, *args):

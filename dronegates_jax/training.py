@@ -172,12 +172,13 @@ def collect_evaluation(chunks: list, num_episodes: int) -> dict:
 
 
 def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, programs: ProgramCache | None = None,
-                   env_params: EnvParams | None = None):
+                   env_params: EnvParams | None = None, compiler_options: dict[str, Any] | None = None):
     """(params, env_params, key) -> per-episode results of ``num_episodes`` fresh
     episodes (see evaluation.rollout), compiled once, at the first call, for
     that call's shapes (a LazyProgram: later calls must match them); through
     ``programs`` when given, so a later run loads it instead of tracing it (its
-    file is told apart by ``env_params``, the values it will be called with)."""
+    file is told apart by ``env_params``, the values it will be called with),
+    with XLA's ``compiler_options``."""
     from dronegates_jax.evaluation import rollout
 
     apply = make_apply_fn(spec)
@@ -189,7 +190,7 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, progra
     return LazyProgram(programs or ProgramCache(None), "evaluator", run,
                        {"spec": _jsonable(spec), "episodes": num_episodes, "horizon": horizon,
                         "env_params": env_params_to_json(env_params) if env_params is not None else None},
-                       prefetch=True)
+                       prefetch=True, compiler_options=compiler_options)
 
 
 def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
@@ -197,6 +198,21 @@ def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
 
 
 # --- compilation cache and timing -------------------------------------------------------
+
+# XLA:CPU options for train()'s initialisation and evaluator programs: at
+# backend optimisation level 1 with the classic loop emitters XLA compiles
+# them in about half the CPU time, and they compute the same bits and run as
+# fast. The env reset rounds differently under them and the epoch runs ~10 %
+# slower, so those two keep XLA's defaults (benchmarks/bench_compile.py
+# measures all four side by side). Not for other backends, and not
+# process-wide (XLA_FLAGS): a user's own programs keep XLA's defaults.
+CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
+
+
+def compiler_options() -> dict[str, Any] | None:
+    """The XLA options train() compiles with on this backend (None: XLA's defaults)."""
+    return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else None
+
 
 DEFAULT_CACHE = Path.home() / ".cache" / "dronegates_jax" / "xla"
 PROGRAM_DIR = "programs"  # ProgramCache's executables, inside the compilation cache directory
@@ -304,6 +320,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     out.mkdir(parents=True, exist_ok=True)
     cache = enable_compile_cache(compile_cache)
     programs = ProgramCache(cache / PROGRAM_DIR if cache else None)
+    options = compiler_options()
     timer = CompileTimer()
     env_params = _env_params(config, spec)
     env = DroneGatesEnv(env_params)
@@ -328,7 +345,8 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     anneal = planned if resume and not resume.trainer_state else total
     loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, network_factory(spec),
                    config.num_envs, config.devices, per_epoch, anneal_env_steps=anneal, programs=programs,
-                   description={"spec": _jsonable(spec), "env_params": env_params_to_json(env_params)})
+                   description={"spec": _jsonable(spec), "env_params": env_params_to_json(env_params)},
+                   compiler_options=options)
     init_seed = config.seed
     if resume and resume.trainer_state:
         try:
@@ -357,17 +375,18 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
 
     rows: list[dict[str, float]] = list(resume.rows) if resume else []
     state = {"snap_steps": [s for s in _snapshot_steps(total, config.snapshots) if s > start],
-             "checkpoint_step": None}
+             "checkpoint_step": None, "writing": False}
     horizon = int(env_params.max_steps)
     # Progress comes from fresh evaluation episodes at every epoch boundary
     # (not from Brax's per-step training-metrics callback: a host callback
     # makes the training program uncacheable and syncs the host every step).
-    probe = make_evaluator(spec, PROBE_EPISODES, horizon, programs, env_params)
+    probe = make_evaluator(spec, PROBE_EPISODES, horizon, programs, env_params, options)
     probe_key = jax.random.PRNGKey(20_000 + config.seed)
 
-    def checkpoint(host_state, probe_result):
-        """Writes the checkpoint of ``host_state`` (a host copy of a LoopState)
-        while the next epoch runs; ``probe_result`` is its evaluation, dispatched."""
+    def checkpoint(host_state, probe_result, wall):
+        """Writes the checkpoint of ``host_state`` (a host copy of a LoopState,
+        whose epoch ended ``wall`` seconds into the run) while later epochs
+        run; ``probe_result`` is its evaluation, dispatched."""
         step = loop.env_steps(host_state)
         params = loop.params(host_state)
         res = {k: np.asarray(v) for k, v in probe_result.items()}  # waits for the probe first: then only writes
@@ -376,7 +395,6 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         while state["snap_steps"] and step >= state["snap_steps"][0]:
             state["snap_steps"].pop(0)
             atomic_write_bytes(out / SNAPSHOT_DIR / f"step_{step:09d}.msgpack", data)
-        wall = time.perf_counter() - t_start
         row = {"env_steps": step, "wall_seconds": round(wall, 3),
                "episode_reward": float(res["return"].mean()), "episode_reward_std": float(res["return"].std()),
                "episode_length": float(res["length"].mean()), "episode_length_std": float(res["length"].std()),
@@ -397,23 +415,45 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     interrupted = False
     # JAX dispatches asynchronously: each epoch is queued before the previous
     # one's checkpoint is written and its probe episodes run beside it (the
-    # epoch donates its input, so the checkpoint works from a host copy), and
-    # the first epoch runs while the evaluator loads and matplotlib imports.
+    # epoch donates its input, so the checkpoint works from a host copy). The
+    # evaluator is traced and compiled (or loaded) in a thread while the first
+    # epochs run; their checkpoints wait in ``pending`` until it is ready.
+    pending: list[tuple[Any, float]] = []  # (host copy of a LoopState, seconds into the run when its epoch ended)
+
+    def write_pending(wait: bool) -> None:
+        """The pending epochs' checkpoints, in order, once the evaluator is
+        ready (``wait``: waiting for it)."""
+        if pending and (wait or probe.ready):
+            state["writing"] = True
+            results = [probe(loop.params(h), env_params, probe_key) for h, _ in pending]  # all queued first
+            for result in results:
+                host_state, wall = pending.pop(0)
+                checkpoint(host_state, result, wall)
+            state["writing"] = False
+
     try:
-        first_params = loop.params(loop_state)  # a host copy, before the epoch donates the state
+        # copies, not views of the device buffers the epoch is given
+        first_params = jax.tree.map(np.array, loop.params(loop_state))
         loop_state, _ = loop.epoch(loop_state)
-        probe.prepare(first_params, env_params, probe_key)
+        probe.prepare_in_background(first_params, env_params, probe_key)
         from dronegates_jax import plots  # noqa: F401  (imported while the first epoch runs)
 
         for k in range(epochs):
             host_state = jax.device_get(loop_state)  # waits for epoch k
-            probe_result = probe(loop.params(host_state), env_params, probe_key)
+            pending.append((host_state, time.perf_counter() - t_start))
             if k + 1 < epochs:
                 loop_state, _ = loop.epoch(loop_state)
-            checkpoint(host_state, probe_result)
+            write_pending(wait=k + 1 == epochs)
         params = loop.params(host_state)
     except KeyboardInterrupt:
         interrupted = True
+        # Ctrl-C while checkpoints are written stops there; otherwise the
+        # epochs already run are kept (their checkpoints wait for the evaluator, seconds)
+        if not state["writing"]:
+            try:
+                write_pending(wait=True)
+            except KeyboardInterrupt:
+                pass
     train_seconds = time.perf_counter() - t_start
     _write_metrics(out / METRICS_FILE, rows)
     if writer is not None:

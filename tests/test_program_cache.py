@@ -103,6 +103,33 @@ def test_lazy_program_compiles_once_then_loads(tmp_path, prefetch, monkeypatch):
     assert loaders == [not prefetch]  # loaded once, in the background when prefetching
 
 
+def test_prepare_in_background_compiles_beside_the_caller_and_reraises_its_error(tmp_path):
+    import threading
+
+    cache = ProgramCache(tmp_path)
+    threads = []
+    original = ProgramCache.compiled
+
+    def compiled(self, *a, **kw):
+        threads.append(threading.current_thread() is threading.main_thread())
+        return original(self, *a, **kw)
+
+    lazy = LazyProgram(cache, "f", f, {}, prefetch=True)
+    try:
+        ProgramCache.compiled = compiled
+        lazy.prepare_in_background(*ARGS)
+        lazy.prepare_in_background(*ARGS)  # a second request starts nothing more
+        assert same(lazy(*ARGS), f(*ARGS)) and lazy.ready
+    finally:
+        ProgramCache.compiled = original
+    assert threads == [False] and (cache.hits, cache.misses) == (0, 1)
+    broken = LazyProgram(ProgramCache(None), "g", jax.jit(lambda x: x @ x), {})
+    broken.prepare_in_background(jnp.ones((2, 3)))  # fails to trace, in the thread
+    with pytest.raises(TypeError):
+        broken(jnp.ones((2, 3)))
+    assert not broken.ready
+
+
 def test_a_tampered_executable_fails_its_checksum_and_is_compiled_again(tmp_path):
     import pickle
 

@@ -81,6 +81,33 @@ def test_load_run_reproduces_the_trained_policy_exactly(trained):
     assert again["episodes"] == result.summary["episodes"] == SMALL["eval_episodes"]
 
 
+def test_compiler_options_change_no_bit_of_the_programs_that_use_them(trained):
+    """train() compiles its initialisation and evaluator with CPU_COMPILER_OPTIONS
+    (cheaper compiles): they must compute what XLA's defaults compute."""
+    from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
+    from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
+    from dronegates_jax.program_cache import ProgramCache
+    from dronegates_jax.training import CPU_COMPILER_OPTIONS, network_factory
+
+    _, result = trained
+    spec, env_params = result.spec, result.env_params
+    key = jax.random.PRNGKey(7)
+    plain = make_evaluator(spec, 32, 200)(result.params, env_params, key)
+    fast = make_evaluator(spec, 32, 200, compiler_options=CPU_COMPILER_OPTIONS)(result.params, env_params, key)
+    bits = lambda x: np.asarray(x).tobytes()  # noqa: E731  (NaN == NaN when the bits are)
+    assert set(plain) == set(fast) and all(bits(plain[k]) == bits(fast[k]) for k in plain)
+    env = DroneGatesEnv(env_params)
+
+    def first(**kw):
+        loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
+                       network_factory(spec), 256, 1, 1, anneal_env_steps=100_000, **kw)
+        return loop._first(jax.random.PRNGKey(1))
+
+    a = first()
+    b = first(programs=ProgramCache(None), description={}, compiler_options=CPU_COMPILER_OPTIONS)
+    assert all(bits(u) == bits(v) for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
+
+
 def test_snapshots_load_in_order(trained):
     out, _ = trained
     snaps = load_run(out).snapshots()

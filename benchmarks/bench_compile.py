@@ -1,0 +1,126 @@
+"""Compile cost of train()'s four programs under XLA's defaults and under
+``training.CPU_COMPILER_OPTIONS``, side by side in one process.
+
+    python benchmarks/bench_compile.py [--repeats 5]
+
+For the default run (`train.py`: 1,024 envs, preset fast, IMM observation)
+each program (init, reset, epoch, evaluator) is traced and lowered once, then
+compiled by XLA with each option set (JAX's persistent cache off; wall and
+process CPU seconds of the compile alone), and run ``repeats`` times per
+option set, alternating, so the machine's drift hits both alike: the median
+run time, and whether the two compiled programs give bit-identical outputs
+on the same inputs. train() uses the options for the programs where they
+change no bit and cost no run time (init, evaluator). Saves
+benchmarks/results/bench_compile.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks._common import machine, save_json  # noqa: E402
+from dronegates_jax import training as T  # noqa: E402
+from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training  # noqa: E402
+from dronegates_jax.ppo_loop import AXIS, PPOLoop, PPOSettings  # noqa: E402
+
+VARIANTS = {"xla_defaults": None, "cpu_compiler_options": T.CPU_COMPILER_OPTIONS}
+
+
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _digest(tree) -> str:
+    return hashlib.sha256(b"".join(np.asarray(x).tobytes() for x in jax.tree.leaves(tree))).hexdigest()[:16]
+
+
+def programs(config: T.TrainConfig):
+    """name -> (jitted or pmapped function, its arguments), as train() builds them."""
+    spec = config.resolved()
+    env_params = T._env_params(config, spec)
+    env = DroneGatesEnv(env_params)
+    settings = PPOSettings.from_spec(spec)
+    epochs, per_epoch = T.plan_epochs(config, spec)
+    def make_loop():
+        return PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, T.network_factory(spec),
+                       config.num_envs, config.devices, per_epoch,
+                       anneal_env_steps=epochs * per_epoch * settings.env_steps_per_training_step)
+
+    # one loop makes the inputs, the other the programs measured: JAX would
+    # otherwise hand back what the first compiled
+    inputs, loop = make_loop(), make_loop()
+    key = jax.random.PRNGKey(config.seed)
+    first = inputs._first(key)
+    state = inputs.init(config.seed)
+    evaluator = T.make_evaluator(spec, T.PROBE_EPISODES, int(env_params.max_steps))
+    epoch_keys = jax.random.split(key, config.devices)
+    # the epoch without donation, so the same inputs can be run again
+    epoch = jax.pmap(loop._training_epoch, axis_name=AXIS)
+    return {
+        "init": (loop._first, (key,)),
+        "reset": (loop._reset, (first[0],)),
+        "epoch": (epoch, (state.training, state.env_state, epoch_keys)),
+        "evaluator": (evaluator.fn, (loop.params(state), env_params, jax.random.PRNGKey(1))),
+    }
+
+
+def measure(name: str, fn, args: tuple, repeats: int) -> dict:
+    t0 = time.perf_counter()
+    lowered = fn.lower(*args)
+    row = {"program": name, "trace_and_lower_s": round(time.perf_counter() - t0, 3)}
+    compiled = {}
+    for variant, options in VARIANTS.items():
+        t0, c0 = time.perf_counter(), _cpu()
+        compiled[variant] = lowered.compile(options)
+        row[f"{variant}_compile_s"] = round(time.perf_counter() - t0, 3)
+        row[f"{variant}_compile_cpu_s"] = round(_cpu() - c0, 3)
+    outputs, times = {}, {v: [] for v in VARIANTS}
+    for i in range(repeats + 1):  # the first round warms up
+        for variant, program in compiled.items():
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(program(*args))
+            if i:
+                times[variant].append(time.perf_counter() - t0)
+            outputs[variant] = _digest(out)
+    for variant in VARIANTS:
+        row[f"{variant}_run_median_s"] = round(statistics.median(times[variant]), 4)
+    row["compile_cpu_ratio"] = round(row["cpu_compiler_options_compile_cpu_s"] / row["xla_defaults_compile_cpu_s"], 3)
+    row["run_time_ratio"] = round(row["cpu_compiler_options_run_median_s"] / row["xla_defaults_run_median_s"], 3)
+    row["bit_identical"] = len(set(outputs.values())) == 1
+    row["used_by_train"] = name in ("init", "evaluator")
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5, help="timed runs of each compiled program per option set")
+    args = ap.parse_args()
+    jax.config.update("jax_enable_compilation_cache", False)
+    rows = []
+    for name, (fn, fn_args) in programs(T.TrainConfig()).items():
+        rows.append(measure(name, fn, fn_args, args.repeats))
+        r = rows[-1]
+        print(f"{name:9s} compile {r['xla_defaults_compile_s']:5.2f} s -> {r['cpu_compiler_options_compile_s']:5.2f} s "
+              f"(CPU x{r['compile_cpu_ratio']:.2f}), run {r['xla_defaults_run_median_s']:.4f} s -> "
+              f"{r['cpu_compiler_options_run_median_s']:.4f} s (x{r['run_time_ratio']:.2f}), "
+              f"bit-identical {r['bit_identical']}", flush=True)
+    path = save_json("bench_compile", {
+        "command": "python benchmarks/bench_compile.py " + " ".join(sys.argv[1:]),
+        "compiler_options": T.CPU_COMPILER_OPTIONS, "repeats": args.repeats, "machine": machine(), "programs": rows})
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
