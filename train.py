@@ -116,8 +116,11 @@ def main(argv=None) -> int:
         fail(str(err))
     except KeyboardInterrupt:
         bar.close()
-        print(f"\ninterrupted: the last checkpoint in {out} is loadable (python eval.py --run {out})",
-              file=sys.stderr)
+        if (Path(out) / "policy.msgpack").exists():
+            print(f"\ninterrupted: the last checkpoint in {out} is loadable (python eval.py --run {out})",
+                  file=sys.stderr)
+        else:
+            print(f"\ninterrupted before the first checkpoint: {out} holds no policy yet", file=sys.stderr)
         return 130
     bar.close()
     print(f"success {100 * summary['success_rate']:.1f} % over {summary['episodes']} fresh episodes, "

@@ -12,9 +12,10 @@ process, and peak memory is that process's), with its summary.json read back.
   times, each its own empty cache), then again on the cache the first filled
   (warm, --warm-runs times): medians, min and max, and whether every run wrote
   the same policy bytes.
-- scaling: --num-envs 256, 1024, 4096: steady training steps/s (env steps
-  between the first and last epoch-end over the wall time between them) and
-  the process's peak resident memory.
+- scaling: --num-envs 256, 1024, 4096, each run twice on one cache (the
+  second measured, with its programs loaded): steady training steps/s (env
+  steps between the first and last epoch-end over the wall time between
+  them) and the process's peak resident memory.
 Saves benchmarks/results/bench_train.json.
 """
 
@@ -29,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, save_json, train_process  # noqa: E402
+from benchmarks._common import RESULTS, machine, save_json, train_process  # noqa: E402
 
 
 def steady_sps(rows: list[dict]) -> float:
@@ -96,6 +97,9 @@ def main(argv=None) -> None:
     if "scaling" in args.parts:
         rows = []
         for n in args.envs:
+            # a first run fills the caches: the measured one's epochs do not
+            # share the CPU with the evaluator's compile (train() overlaps them)
+            train_process(["--num-envs", str(n)], work / f"envs{n}-first", cache)
             r = train_process(["--num-envs", str(n)], work / f"envs{n}", cache)
             s = r["summary"]
             rows.append({"num_envs": n, "steady_steps_per_s": round(steady_sps(r["metrics"])),
@@ -104,6 +108,12 @@ def main(argv=None) -> None:
             print(f"{n:5d} envs: {rows[-1]['steady_steps_per_s']:,} steps/s, peak {s.get('peak_rss_mb')} MB, "
                   f"success {100 * s['success_rate']:.1f} %", flush=True)
         out["scaling"] = rows
+    previous = RESULTS / "bench_train.json"
+    if previous.exists():  # the parts not run this time keep their last results
+        from dronegates_jax.io import read_json
+
+        kept = {k: v for k, v in read_json(previous).items() if k in ("seeds", "timing", "scaling") and k not in out}
+        out = {**kept, **out, "parts_from_an_earlier_command": sorted(kept)}
     path = save_json("bench_train", out)
     print(f"saved {path}")
 
