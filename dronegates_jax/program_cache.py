@@ -12,7 +12,8 @@ every module of this package, the versions of jax, jaxlib, brax, flax, optax,
 chex and numpy, JAX's configuration, XLA_FLAGS, the CPU's model and flags,
 the devices and the process's place among processes) and the caller's
 description of it (the resolved preset, env parameters and batch geometry:
-what the Python closure bakes in). The file holds the argument signature (tree
+what the Python closure bakes in), with the XLA options it is compiled with
+(``compiler_options``). The file holds the argument signature (tree
 structure, shapes, dtypes, shardings) and the devices it was compiled for,
 checked before it is used, and a SHA-256 of the executable, checked before
 it is loaded. Change any of them and the program is compiled afresh; files of
