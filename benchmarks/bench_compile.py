@@ -1,16 +1,17 @@
-"""Compile cost of train()'s four programs under XLA's defaults and under
+"""Compile cost of train()'s five programs under XLA's defaults and under
 ``training.CPU_COMPILER_OPTIONS``, side by side in one process.
 
     python benchmarks/bench_compile.py [--repeats 5]
 
 For the default run (`train.py`: 1,024 envs, preset fast, IMM observation)
-each program (init, reset, epoch, evaluator) is traced and lowered once, then
+each program (init, reset, PPO's collect and learn steps, evaluator) is traced
+and lowered once, then
 compiled by XLA with each option set (JAX's persistent cache off; wall and
 process CPU seconds of the compile alone), and run ``repeats`` times per
 option set, alternating, so the machine's drift hits both alike: the median
 run time, and whether the two compiled programs give bit-identical outputs
-on the same inputs. train() uses the options for the programs where they
-change no bit and cost no run time (init, evaluator). Saves
+on the same inputs. train() uses the options for the programs that step
+the envs (all but learn, whose SGD passes are most of a run's time). Saves
 benchmarks/results/bench_compile.json.
 """
 
@@ -27,6 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks._common import machine, save_json  # noqa: E402
@@ -65,13 +67,17 @@ def programs(config: T.TrainConfig):
     first = inputs._first(key)
     state = inputs.init(config.seed)
     evaluator = T.make_evaluator(spec, T.PROBE_EPISODES, int(env_params.max_steps))
-    epoch_keys = jax.random.split(key, config.devices)
-    # the epoch without donation, so the same inputs can be run again
-    epoch = jax.pmap(loop._training_epoch, axis_name=AXIS)
+    step_keys = jax.random.split(key, config.devices)
+    # PPO's two steps without donation, so the same inputs can be run again
+    collect = jax.pmap(loop._collect_step, axis_name=AXIS)
+    # (collect donates the env states: it is given a copy)
+    _, data, normalizer, key_sgd, _ = inputs._collect(state.training, jax.tree.map(jnp.copy, state.env_state),
+                                                      step_keys)
     return {
         "init": (loop._first, (key,)),
         "reset": (loop._reset, (first[0],)),
-        "epoch": (epoch, (state.training, state.env_state, epoch_keys)),
+        "collect": (collect, (state.training, state.env_state, step_keys)),
+        "learn": (jax.pmap(loop._learn_step, axis_name=AXIS), (state.training, data, normalizer, key_sgd)),
         "evaluator": (evaluator.fn, (loop.params(state), env_params, jax.random.PRNGKey(1))),
     }
 
@@ -99,7 +105,7 @@ def measure(name: str, fn, args: tuple, repeats: int) -> dict:
     row["compile_cpu_ratio"] = round(row["cpu_compiler_options_compile_cpu_s"] / row["xla_defaults_compile_cpu_s"], 3)
     row["run_time_ratio"] = round(row["cpu_compiler_options_run_median_s"] / row["xla_defaults_run_median_s"], 3)
     row["bit_identical"] = len(set(outputs.values())) == 1
-    row["used_by_train"] = name in ("init", "evaluator")
+    row["used_by_train"] = name != "learn"
     return row
 
 

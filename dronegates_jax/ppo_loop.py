@@ -119,17 +119,23 @@ class PPOLoop:
     ``epoch(state)`` runs ``training_steps_per_epoch`` training steps (one
     rollout of N x unroll_length x (batch_size * num_minibatches / N) steps and
     ``num_updates_per_batch`` passes of minibatch SGD each) and returns the next
-    LoopState and the epoch's mean loss metrics. One compile serves every epoch.
+    LoopState and the epoch's mean loss metrics. A training step is two
+    compiled programs, ``collect`` (the rollout and the normaliser update) and
+    ``learn`` (the SGD passes), the same bits as Brax's one program; one
+    compile of each serves every epoch, whatever its length.
     With ``settings.learning_rate_schedule == "linear"`` the learning rate falls
     linearly from ``learning_rate`` to 0 at ``anneal_env_steps`` env steps (the
     run's planned length; it stays 0 beyond).
 
-    With ``programs`` (a ProgramCache) the initialisation, the reset and the
-    epoch are compiled through it at their first call, so a later process with the same settings
-    loads them instead of tracing them; ``description`` then says what the env
-    and the network factory bake in (JSON-able: the preset and env parameters),
-    the loop adds its own settings; ``compiler_options`` (XLA's, with
-    ``programs`` only) are used for the initialisation's compile."""
+    With ``programs`` (a ProgramCache) the initialisation, the reset, collect
+    and learn are compiled through it at their first call, so a later process
+    with the same settings loads them instead of tracing them; ``description``
+    then says what the env and the network factory bake in (JSON-able: the
+    preset and env parameters), the loop adds its own settings.
+    ``compiler_options`` (XLA's) are used for the compiles of the
+    initialisation, the reset and collect: the programs that step the envs,
+    where XLA's compile is most of the cost; learn, where most of the run time
+    goes, keeps XLA's defaults."""
 
     def __init__(self, env: envs.Env, settings: PPOSettings, network_factory: Callable, num_envs: int,
                  devices: int, training_steps_per_epoch: int, anneal_env_steps: int | None = None,
@@ -167,21 +173,28 @@ class PPOLoop:
         # so the first epoch's program serves every epoch instead of the second
         # being traced and compiled again.
         self._reshard = jax.pmap(lambda tree: tree, axis_name=AXIS)
-        self._epoch = jax.pmap(self._training_epoch, axis_name=AXIS, donate_argnums=(0, 1))
+        # A training step is two programs: ``collect`` steps the envs (most of
+        # the compile: the env step with its reset inside), ``learn`` runs the
+        # SGD passes (most of the run time). ``compiler_options`` are not used
+        # for learn, so the learning step keeps XLA's fastest code.
+        self._collect = jax.pmap(self._collect_step, axis_name=AXIS, donate_argnums=(1,))
+        self._learn = jax.pmap(self._learn_step, axis_name=AXIS, donate_argnums=(0,))
+        self._mean = jax.jit(_mean_metrics)
         self._first = jax.jit(self._first_keys_and_params)
+        if programs is None and compiler_options is not None:
+            programs, description = ProgramCache(None), description or {}
         if programs is not None:
             if description is None:
                 raise ValueError("a ProgramCache needs a description of the env and the network")
             described = {**description, "loop": {**dataclasses.asdict(s), "num_envs": num_envs, "devices": devices,
-                                                 "training_steps_per_epoch": self.training_steps_per_epoch,
                                                  "anneal_env_steps": anneal_env_steps}}
-            self._first = LazyProgram(programs, "init", self._first, described, compiler_options=compiler_options)
-            # XLA's defaults for the reset and the epoch: under those options
-            # the env's reset rounds differently, and the epoch runs ~10 %
-            # slower (benchmarks/bench_compile.py)
-            self._reset = LazyProgram(programs, "reset", self._reset, described)
-            # the largest program loads in the background while init and reset run
-            self._epoch = LazyProgram(programs, "epoch", self._epoch, described, prefetch=True)
+            options = compiler_options
+            self._first = LazyProgram(programs, "init", self._first, described, compiler_options=options)
+            self._reset = LazyProgram(programs, "reset", self._reset, described, compiler_options=options)
+            # the largest programs load in the background while init and reset run
+            self._collect = LazyProgram(programs, "collect", self._collect, described, prefetch=True,
+                                        compiler_options=options)
+            self._learn = LazyProgram(programs, "learn", self._learn, described, prefetch=True)
 
     # -- the state ------------------------------------------------------------------
 
@@ -273,18 +286,36 @@ class PPOLoop:
         Returns as soon as the epoch is dispatched (JAX's asynchronous
         dispatch): the next state and the epoch's mean loss metrics, each (D,)
         (one per device), are device arrays that reading waits for."""
+        keys, local_key = self._epoch_keys(state)
+        training, env_state, metrics = state.training, state.env_state, []
+        for _ in range(self.training_steps_per_epoch):
+            env_state, data, normalizer, key_sgd, keys = self._collect(training, env_state, keys)
+            training, step_metrics = self._learn(training, data, normalizer, key_sgd)
+            metrics.append(step_metrics)
+        return LoopState(training=training, env_state=env_state, key=local_key), self._mean(metrics)
+
+    def prepare(self, state: LoopState, before_compile: Callable[[], None] | None = None) -> None:
+        """With a ProgramCache: compiles (or loads) the program an epoch from
+        ``state`` starts with, without running it. ``before_compile`` is called
+        on this thread once that program is traced, just before XLA compiles it
+        (not when it is loaded): the caller can start tracing other programs in
+        a thread, beside XLA's compile. Without a ProgramCache it does nothing."""
+        if isinstance(self._collect, LazyProgram):
+            self._collect.prepare(state.training, state.env_state, self._epoch_keys(state)[0],
+                                  before_compile=before_compile)
+
+    def _epoch_keys(self, state: LoopState) -> tuple[jax.Array, jax.Array]:
+        """Brax's split of the host key: the epoch's device keys (D, 2) and the next epoch's key."""
         epoch_key, local_key = jax.random.split(state.key)
-        epoch_keys = jax.random.split(epoch_key, self.devices)
-        training, env_state, metrics = self._epoch(state.training, state.env_state, epoch_keys)
-        return LoopState(training=training, env_state=env_state, key=local_key), metrics
+        return jax.random.split(epoch_key, self.devices), local_key
 
-    def _training_epoch(self, training: TrainingState, env_state: envs.State, key: jax.Array):
-        (training, env_state, _), metrics = jax.lax.scan(
-            self._training_step, (training, env_state, key), (), length=self.training_steps_per_epoch)
-        return training, env_state, jax.tree.map(jnp.mean, metrics)
-
-    def _training_step(self, carry, _):
-        training, env_state, key = carry
+    def _collect_step(self, training: TrainingState, env_state: envs.State, key: jax.Array):
+        """A training step's rollout (Brax's key splits): the next env states, the
+        transitions (batch_size * num_minibatches / N unrolls per env, as rows of
+        unroll_length steps), the normaliser updated with their observations,
+        the SGD key and the next step's key. The normaliser is updated here,
+        where the transitions are made, as in Brax's one program: XLA then sums
+        them in the same order (in learn it rounds differently)."""
         s = self.settings
         key_sgd, key_unroll, new_key = jax.random.split(key, 3)
         policy = self.make_policy((training.normalizer_params, training.params.policy, training.params.value))
@@ -302,12 +333,19 @@ class PPOLoop:
         data = jax.tree.map(lambda x: jnp.swapaxes(x, 1, 2), data)
         data = jax.tree.map(lambda x: jnp.reshape(x, (-1,) + x.shape[2:]), data)
         normalizer = running_statistics.update(training.normalizer_params, data.observation, pmap_axis_name=AXIS)
+        return env_state, data, normalizer, key_sgd, new_key
+
+    def _learn_step(self, training: TrainingState, data, normalizer, key_sgd: jax.Array):
+        """A training step's learning: num_updates_per_batch passes of minibatch
+        SGD over ``data`` with the updated ``normalizer``; the next
+        TrainingState and the step's mean loss metrics."""
+        s = self.settings
         (opt_state, params, _), metrics = jax.lax.scan(
             functools.partial(self._sgd_pass, data=data, normalizer=normalizer),
             (training.optimizer_state, training.params, key_sgd), (), length=s.num_updates_per_batch)
         training = TrainingState(optimizer_state=opt_state, params=params, normalizer_params=normalizer,
                                  env_steps=training.env_steps + s.env_steps_per_training_step)
-        return (training, env_state, new_key), metrics
+        return training, jax.tree.map(jnp.mean, metrics)
 
     def _sgd_pass(self, carry, _, data, normalizer):
         opt_state, params, key = carry
@@ -326,6 +364,11 @@ class PPOLoop:
         (_, metrics), grads = self._loss_and_grad(params, normalizer, data, key_loss)
         updates, opt_state = self.optimizer.update(grads, opt_state)
         return (opt_state, optax.apply_updates(params, updates), key), metrics
+
+
+def _mean_metrics(metrics: list[dict[str, jax.Array]]) -> dict[str, jax.Array]:
+    """The mean over training steps of each step's (D,) metrics."""
+    return jax.tree.map(lambda *steps: jnp.mean(jnp.stack(steps), axis=0), *metrics)
 
 
 def _unreplicate(tree):

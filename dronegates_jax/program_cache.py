@@ -31,7 +31,7 @@ Caveat: an executable JAX fetched from its own persistent cache serialises
 without its kernels (jax 0.9.2), so ProgramCache compiles with that cache off;
 a process that already compiled the same program through JAX's cache could
 still be handed that executable from JAX's in-memory memo. train() never
-compiles its four programs any other way.
+compiles its five programs any other way.
 """
 
 from __future__ import annotations
@@ -159,11 +159,13 @@ class ProgramCache:
             return None
 
     def compiled(self, name: str, fn, args: tuple, description: dict[str, Any],
-                 loaded: Loaded | None | bool = True, compiler_options: dict[str, Any] | None = None
-                 ) -> jax.stages.Compiled:
+                 loaded: Loaded | None | bool = True, compiler_options: dict[str, Any] | None = None,
+                 before_compile: Callable[[], None] | None = None) -> jax.stages.Compiled:
         """``loaded``: what ``load`` already returned (None: nothing stored);
         True (the default) loads here. ``compiler_options``: XLA options for
-        this program's compile (``Lowered.compile``'s), part of its key."""
+        this program's compile (``Lowered.compile``'s), part of its key.
+        ``before_compile`` is called once the program is traced and lowered,
+        just before XLA compiles it (never when it is loaded)."""
         if loaded is True:
             loaded = self.load(name, description, compiler_options)
         sig = signature(args)
@@ -171,9 +173,12 @@ class ProgramCache:
             self.hits += 1
             return loaded[1]
         self.misses += 1
+        lowered = fn.lower(*args)
+        if before_compile is not None:
+            before_compile()
         if self.directory is None:
-            return fn.lower(*args).compile(compiler_options)
-        program = _compile_bypassing_persistent_cache(fn.lower(*args), compiler_options)
+            return lowered.compile(compiler_options)
+        program = _compile_bypassing_persistent_cache(lowered, compiler_options)
         try:
             self._store(name, _with_options(description, compiler_options), sig, program)
         except Exception as err:  # e.g. a read-only or full disk: this run goes on
@@ -261,10 +266,12 @@ class LazyProgram:
         """Compiled or loaded: a call now does not wait for XLA."""
         return self._program is not None
 
-    def prepare_in_background(self, *args) -> None:
-        """Starts ``prepare(*args)`` in a background thread (not a daemon): the
-        tracing there runs while the caller's thread waits on XLA. The next
-        ``prepare`` or call waits for it (and raises what it raised)."""
+    def prepare_in_background(self, *args, before_compile: Callable[[], None] | None = None) -> None:
+        """Starts ``prepare(*args, before_compile=...)`` in a background thread
+        (not a daemon): the tracing there runs while the caller's thread waits
+        on XLA (``before_compile`` may wait for the caller's own compiles to
+        finish first). The next ``prepare`` or call waits for it (and raises
+        what it raised)."""
         if self._program is not None or self._compiling:
             return
         self._compiling = True
@@ -274,7 +281,7 @@ class LazyProgram:
             try:
                 if loading is not None:
                     loading.join()
-                self._compile(*args)
+                self._compile(*args, before_compile=before_compile)
             except BaseException as err:  # raised again on the caller's thread
                 self._error = err
 
@@ -289,15 +296,16 @@ class LazyProgram:
             err, self._error = self._error, None
             raise err
 
-    def prepare(self, *args) -> None:
-        """Compiles (or loads) the program for ``args`` now, without running it."""
+    def prepare(self, *args, before_compile: Callable[[], None] | None = None) -> None:
+        """Compiles (or loads) the program for ``args`` now, without running it;
+        ``before_compile`` as in ``ProgramCache.compiled``."""
         self._join()
-        self._compile(*args)
+        self._compile(*args, before_compile=before_compile)
 
-    def _compile(self, *args) -> None:
+    def _compile(self, *args, before_compile: Callable[[], None] | None = None) -> None:
         if self._program is None:
             self._program = self.cache.compiled(self.name, self.fn, args, self.description, loaded=self._loaded,
-                                                compiler_options=self.compiler_options)
+                                                compiler_options=self.compiler_options, before_compile=before_compile)
             self._loaded = None
 
     def __call__(self, *args):

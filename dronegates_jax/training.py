@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -199,12 +200,14 @@ def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
 
 # --- compilation cache and timing -------------------------------------------------------
 
-# XLA:CPU options for train()'s initialisation and evaluator programs: at
-# backend optimisation level 1 with the classic loop emitters XLA compiles
-# them in about half the CPU time, and they compute the same bits and run as
-# fast. The env reset rounds differently under them and the epoch runs ~10 %
-# slower, so those two keep XLA's defaults (benchmarks/bench_compile.py
-# measures all four side by side). Not for other backends, and not
+# XLA:CPU options for train()'s programs that step the envs (initialisation,
+# reset, PPO's collect step, the evaluator): at backend optimisation level 1
+# with the classic loop emitters XLA compiles them in about half the CPU time
+# and they run about as fast; the env's reset and step then round some results
+# differently from XLA's defaults (a different, equally valid trained policy).
+# PPO's learn step (the SGD passes: most of the run time) keeps XLA's
+# defaults: it runs ~10 % slower under these (benchmarks/bench_compile.py
+# measures each program under both). Not for other backends, and not
 # process-wide (XLA_FLAGS): a user's own programs keep XLA's defaults.
 CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 
@@ -330,7 +333,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     if (resume and resume.steps_per_epoch and config.timesteps % (resume.steps_per_epoch * per_step) == 0
             and config.timesteps // (resume.steps_per_epoch * per_step) <= config.num_epochs):
         # the rest of the run's plan (whole epochs of it): keep its epoch length,
-        # so the continuation runs the program an uninterrupted run would have
+        # so the continuation checkpoints where an uninterrupted run would have
         per_epoch = resume.steps_per_epoch
         epochs = config.timesteps // (per_epoch * per_step)
     planned = epochs * per_epoch * per_step
@@ -434,8 +437,22 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     try:
         # copies, not views of the device buffers the epoch is given
         first_params = jax.tree.map(np.array, loop.params(loop_state))
-        loop_state, _ = loop.epoch(loop_state)
-        probe.prepare_in_background(first_params, env_params, probe_key)
+
+        epoch_compiled = threading.Event()
+
+        def prepare_probe():
+            probe.prepare_in_background(first_params, env_params, probe_key, before_compile=epoch_compiled.wait)
+
+        # A cold run traces the evaluator beside XLA's compile of the epoch's
+        # first program (tracing is Python on one core, the compile leaves part
+        # of the second), then compiles it once the epoch's programs are
+        # compiled, while the first epochs run.
+        try:
+            loop.prepare(loop_state, before_compile=prepare_probe)
+            loop_state, _ = loop.epoch(loop_state)
+        finally:
+            epoch_compiled.set()
+        prepare_probe()  # when the epoch's programs were loaded instead (a no-op otherwise)
         from dronegates_jax import plots  # noqa: F401  (imported while the first epoch runs)
 
         for k in range(epochs):
@@ -483,7 +500,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     summary["eval_seconds"] = round(eval_seconds + time.perf_counter() - t_eval, 2)  # less the curve drawn between
     summary["steps_per_s"] = round(planned / max(train_seconds, 1e-9))
     summary["compile_seconds"] = round(timer.seconds, 2)
-    # the reset, init, epoch and evaluator programs: loaded from the program cache or compiled
+    # the init, reset, collect, learn and evaluator programs: loaded from the program cache or compiled
     summary["programs"] = {"loaded": programs.hits, "compiled": programs.misses}
     summary["peak_rss_mb"] = _peak_rss_mb()
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)

@@ -130,6 +130,36 @@ def test_prepare_in_background_compiles_beside_the_caller_and_reraises_its_error
     assert not broken.ready
 
 
+def test_before_compile_runs_after_tracing_and_only_when_compiling(tmp_path):
+    """The hook train() uses to trace the evaluator beside XLA's compile of the
+    epoch: called once the program is lowered (its trace done), before XLA
+    compiles it, on the compiling thread; never for a program that is loaded."""
+    import threading
+
+    events = []
+    original = jax.stages.Lowered.compile
+
+    def compile_(self, *a, **kw):
+        events.append("compile")
+        return original(self, *a, **kw)
+
+    def hook():
+        events.append(("hook", threading.current_thread().name))
+
+    jax.stages.Lowered.compile = compile_
+    try:
+        LazyProgram(ProgramCache(tmp_path), "f", f, {}).prepare(*ARGS, before_compile=hook)
+        background = LazyProgram(ProgramCache(tmp_path / "other"), "f", f, {})
+        background.prepare_in_background(*ARGS, before_compile=hook)
+        assert same(background(*ARGS), f(*ARGS))
+        loaded = LazyProgram(ProgramCache(tmp_path), "f", f, {})
+        loaded.prepare(*ARGS, before_compile=hook)
+    finally:
+        jax.stages.Lowered.compile = original
+    assert events == [("hook", "MainThread"), "compile", ("hook", "compile f"), "compile"]
+    assert same(loaded(*ARGS), f(*ARGS))
+
+
 def test_a_tampered_executable_fails_its_checksum_and_is_compiled_again(tmp_path):
     import pickle
 

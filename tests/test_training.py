@@ -82,8 +82,10 @@ def test_load_run_reproduces_the_trained_policy_exactly(trained):
 
 
 def test_compiler_options_change_no_bit_of_the_programs_that_use_them(trained):
-    """train() compiles its initialisation and evaluator with CPU_COMPILER_OPTIONS
-    (cheaper compiles): they must compute what XLA's defaults compute."""
+    """train() compiles the programs that step the envs with CPU_COMPILER_OPTIONS
+    (cheaper compiles). The initialisation and the evaluator must compute what
+    XLA's defaults compute (the reset and PPO's collect step round some env
+    results differently: benchmarks/bench_compile.py)."""
     from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
     from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
     from dronegates_jax.program_cache import ProgramCache
@@ -264,20 +266,20 @@ def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
 
 def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_path):
     """Also through the program cache: the second run loads the first's
-    programs (init, reset, epoch, evaluator) instead of tracing them, and
+    programs (init, reset, collect, learn, evaluator) instead of tracing them, and
     gives the same bytes as the run compiled without any cache."""
     out, _ = trained
     cache = tmp_path / "cache"
-    for name, loaded in (("compiles", 0), ("loads", 4)):
+    for name, loaded in (("compiles", 0), ("loads", 5)):
         again = tmp_path / name
         res = train(TrainConfig(**SMALL), again, compile_cache=cache)
-        assert res.summary["programs"] == {"loaded": loaded, "compiled": 4 - loaded}
+        assert res.summary["programs"] == {"loaded": loaded, "compiled": 5 - loaded}
         assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
         assert (again / "trainer_state.msgpack").read_bytes() == (out / "trainer_state.msgpack").read_bytes()
         assert metric_columns(again) == metric_columns(out)
         a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
         assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
-    assert len(list((cache / "programs").glob("*.bin"))) == 4
+    assert len(list((cache / "programs").glob("*.bin"))) == 5
 
 
 def test_train_cli_resume_errors(tmp_path, trained):
