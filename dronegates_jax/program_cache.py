@@ -153,6 +153,7 @@ class ProgramCache:
             by_id = {d.id: d for d in jax.devices()}
             # the devices it was compiled for, in order (by default all of the
             # process's devices, which fails for a one-device program on two)
+            _prepare_lapack()
             return sig, serialize_executable.deserialize_and_load(
                 payload, in_tree, out_tree, execution_devices=[by_id[i] for i in device_ids])
         except Exception:  # whatever went wrong, the answer is: compile it again
@@ -231,6 +232,24 @@ def _compile_bypassing_persistent_cache(lowered, compiler_options=None) -> jax.s
 # XLA's compile already keeps both cores of a small machine busy, so compiles
 # one after the other lose nothing; tracing (Python) runs beside them.
 _COMPILE_LOCK = threading.Lock()
+_LAPACK_LOCK = threading.Lock()
+_lapack_ready = False
+
+
+def _prepare_lapack() -> None:
+    """Makes the CPU's LAPACK kernels callable before an executable is loaded.
+    jaxlib fills their function table when it lowers a LAPACK call, not when
+    it loads an executable that makes one: a stored program with a QR (the
+    paper preset's orthogonal initialisation) run in a fresh process jumped
+    through an empty table (a segmentation fault; jax 0.9.2). Lowering one
+    Cholesky (public API, ~10 ms, once per process) fills it."""
+    global _lapack_ready
+    if _lapack_ready or jax.default_backend() != "cpu":
+        return
+    with _LAPACK_LOCK:
+        if not _lapack_ready:
+            jax.jit(jax.lax.linalg.cholesky).lower(jax.ShapeDtypeStruct((2, 2), jax.numpy.float32))
+            _lapack_ready = True
 
 
 class LazyProgram:

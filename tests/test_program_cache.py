@@ -231,3 +231,28 @@ def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, 
         assert res.returncode == 0, res.stderr[-2000:]
         lines.append(res.stdout.split()[-3:])
     assert lines == [["0", "2", "True"], ["2", "0", "True"], ["2", "0", "True"]]
+
+
+LAPACK_SCRIPT = textwrap.dedent("""
+    import jax, jax.numpy as jnp, numpy as np
+    from dronegates_jax.program_cache import ProgramCache
+    qr = jax.jit(lambda x: jnp.linalg.qr(x)[0] @ jnp.ones(3))
+    x = jnp.arange(9.0).reshape(3, 3) + jnp.eye(3)
+    cache = ProgramCache({programs!r})
+    out = np.asarray(cache.compiled("qr", qr, (x,), {{}})(x))  # loaded: run before any LAPACK call is lowered
+    print(cache.hits, cache.misses, np.array_equal(out, np.asarray(qr(x))))
+""")
+
+
+def test_a_loaded_program_that_calls_lapack_runs_in_a_fresh_process(tmp_path):
+    """jaxlib fills its LAPACK function table when it lowers a LAPACK call, not
+    when it loads an executable making one: the paper preset's stored
+    initialisation (a QR, for the orthogonal init) crashed every warm run
+    (segmentation fault) until ProgramCache.load prepared LAPACK first."""
+    script = LAPACK_SCRIPT.format(programs=str(tmp_path / "programs"))
+    lines = []
+    for _ in range(2):  # 1: compiles and stores; 2: loads in a fresh process
+        res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+        assert res.returncode == 0, f"exit {res.returncode}: {res.stderr[-2000:]}"
+        lines.append(res.stdout.split()[-3:])
+    assert lines == [["0", "1", "True"], ["1", "0", "True"]]
