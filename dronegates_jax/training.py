@@ -203,8 +203,9 @@ def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
 # XLA:CPU options for train()'s programs that step the envs (initialisation,
 # reset, PPO's collect step, the evaluator): at backend optimisation level 1
 # with the classic loop emitters XLA compiles them in about half the CPU time
-# and they run about as fast; the env's reset and step then round some results
-# differently from XLA's defaults (a different, equally valid trained policy).
+# and they run about as fast. The reset and collect programs then round some of
+# the env's results differently from XLA's defaults (init and the evaluator do
+# not): a different, equally valid trained policy.
 # PPO's learn step (the SGD passes: most of the run time) keeps XLA's
 # defaults: it runs ~10 % slower under these (benchmarks/bench_compile.py
 # measures each program under both). Not for other backends, and not
