@@ -121,8 +121,9 @@ class PPOLoop:
     ``num_updates_per_batch`` passes of minibatch SGD each) and returns the next
     LoopState and the epoch's mean loss metrics. A training step is two
     compiled programs, ``collect`` (the rollout and the normaliser update) and
-    ``learn`` (the SGD passes), the same bits as Brax's one program; one
-    compile of each serves every epoch, whatever its length.
+    ``learn`` (the SGD passes), the same bits as Brax's one program under the
+    same XLA options; one compile of each serves every epoch, whatever its
+    length.
     With ``settings.learning_rate_schedule == "linear"`` the learning rate falls
     linearly from ``learning_rate`` to 0 at ``anneal_env_steps`` env steps (the
     run's planned length; it stays 0 beyond).
@@ -169,9 +170,9 @@ class PPOLoop:
         self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
         self._reset = jax.pmap(env.reset, axis_name=AXIS)
         # One identity pass through pmap lays every leaf out on the devices as
-        # the epoch's own outputs are (device_put_replicated's layout differs),
-        # so the first epoch's program serves every epoch instead of the second
-        # being traced and compiled again.
+        # collect's and learn's own outputs are (device_put_replicated's layout
+        # differs), so their first programs serve every training step instead
+        # of the second being traced and compiled again.
         self._reshard = jax.pmap(lambda tree: tree, axis_name=AXIS)
         # A training step is two programs: ``collect`` steps the envs (most of
         # the compile: the env step with its reset inside), ``learn`` runs the

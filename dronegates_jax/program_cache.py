@@ -2,8 +2,9 @@
 
 JAX's persistent compilation cache saves XLA's compile, not the work before
 it: every process still traces the Python code into a jaxpr and lowers it to
-StableHLO to compute the cache key, which for the PPO epoch, the env reset,
-the initialisation and the evaluator is ~5 s of a 15 s run on 2 CPU cores.
+StableHLO to compute the cache key, which for PPO's collect and learn steps,
+the env reset, the initialisation and the evaluator was ~5 s of a 15 s run on
+2 CPU cores.
 ``ProgramCache`` stores the compiled executable itself
 (``jax.experimental.serialize_executable``) and loads it back without tracing.
 
@@ -16,9 +17,9 @@ what the Python closure bakes in), with the XLA options it is compiled with
 (``compiler_options``). The file holds the argument signature (tree
 structure, shapes, dtypes, shardings) and the devices it was compiled for,
 checked before it is used, and a SHA-256 of the executable, checked before
-it is loaded. Change any of them and the program is compiled afresh; files of
-the same name from another environment (an older version of the code) are
-then deleted. A file that cannot be read, fails its checksum or does not load
+it is loaded. Change any of them and the program is compiled afresh; files
+from another environment (an older version of the code or libraries) are
+deleted when a program is stored. A file that cannot be read, fails its checksum or does not load
 is compiled again and rewritten (atomically). Writing is best effort: a cache
 directory that cannot be written costs the next run its speed, never this
 run its result (a warning says so).
@@ -199,10 +200,11 @@ class ProgramCache:
         path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(path, pickle.dumps((sig, device_ids, hashlib.sha256(payload).hexdigest(), payload,
                                                in_tree, out_tree)))
-        # the same program from another environment (older code or libraries)
-        # will not load again here: drop it, so the cache does not grow
-        for stale in path.parent.glob(f"{name}-*.bin"):
-            if not stale.name.startswith(f"{name}-{self._digest}-"):
+        # programs from another environment (older code or libraries, also
+        # programs the code no longer has, as the one-program PPO epoch) will
+        # not load again here: drop them, so the cache does not grow
+        for stale in path.parent.glob("*.bin"):
+            if f"-{self._digest}-" not in stale.name:
                 stale.unlink(missing_ok=True)
 
 

@@ -203,12 +203,12 @@ def _jsonable(spec: dict[str, Any]) -> dict[str, Any]:
 # XLA:CPU options for train()'s programs that step the envs (initialisation,
 # reset, PPO's collect step, the evaluator): at backend optimisation level 1
 # with the classic loop emitters XLA compiles them in about half the CPU time
-# and they run about as fast. The reset and collect programs then round some of
-# the env's results differently from XLA's defaults (init and the evaluator do
-# not): a different, equally valid trained policy.
-# PPO's learn step (the SGD passes: most of the run time) keeps XLA's
-# defaults: it runs ~10 % slower under these (benchmarks/bench_compile.py
-# measures each program under both). Not for other backends, and not
+# and their runs take up to ~1.1-1.3x as long, a few milliseconds a call. The
+# reset and collect programs then round some of the env's results differently
+# from XLA's defaults (init and the evaluator do not): a different, equally
+# valid trained policy. PPO's learn step keeps XLA's defaults: its SGD passes
+# are most of a run's time (~80 ms a training step, ~1.1x under these options;
+# benchmarks/bench_compile.py measures each program under both). Not for other backends, and not
 # process-wide (XLA_FLAGS): a user's own programs keep XLA's defaults.
 CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 
@@ -333,8 +333,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     per_step = settings.env_steps_per_training_step
     if (resume and resume.steps_per_epoch and config.timesteps % (resume.steps_per_epoch * per_step) == 0
             and config.timesteps // (resume.steps_per_epoch * per_step) <= config.num_epochs):
-        # the rest of the run's plan (whole epochs of it): keep its epoch length,
-        # so the continuation checkpoints where an uninterrupted run would have
+        # the rest of the run's plan (whole epochs of it): keep its epoch length:
+        # the key splits once per epoch, so the continuation then runs (and
+        # checkpoints) what an uninterrupted run would have
         per_epoch = resume.steps_per_epoch
         epochs = config.timesteps // (per_epoch * per_step)
     planned = epochs * per_epoch * per_step
@@ -420,8 +421,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     # JAX dispatches asynchronously: each epoch is queued before the previous
     # one's checkpoint is written and its probe episodes run beside it (the
     # epoch donates its input, so the checkpoint works from a host copy). The
-    # evaluator is traced and compiled (or loaded) in a thread while the first
-    # epochs run; their checkpoints wait in ``pending`` until it is ready.
+    # evaluator is traced in a thread beside XLA's compile of collect and
+    # compiled (or loaded) there while the first epochs run; their checkpoints
+    # wait in ``pending`` until it is ready.
     pending: list[tuple[Any, float]] = []  # (host copy of a LoopState, seconds into the run when its epoch ended)
 
     def write_pending(wait: bool) -> None:
@@ -439,10 +441,15 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         # copies, not views of the device buffers the epoch is given
         first_params = jax.tree.map(np.array, loop.params(loop_state))
 
-        epoch_compiled = threading.Event()
+        epoch_compiled, stopped = threading.Event(), []
+
+        def after_epoch_programs():
+            epoch_compiled.wait()
+            if stopped:  # the run ended before its first epoch: no evaluator to compile
+                raise _Stopped()
 
         def prepare_probe():
-            probe.prepare_in_background(first_params, env_params, probe_key, before_compile=epoch_compiled.wait)
+            probe.prepare_in_background(first_params, env_params, probe_key, before_compile=after_epoch_programs)
 
         # A cold run traces the evaluator beside XLA's compile of the epoch's
         # first program (tracing is Python on one core, the compile leaves part
@@ -451,6 +458,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
         try:
             loop.prepare(loop_state, before_compile=prepare_probe)
             loop_state, _ = loop.epoch(loop_state)
+        except BaseException:
+            stopped.append(True)
+            raise
         finally:
             epoch_compiled.set()
         prepare_probe()  # when the epoch's programs were loaded instead (a no-op otherwise)
@@ -507,6 +517,10 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
     write_json(out / SUMMARY_FILE, summary)
     return TrainResult(summary=summary, params=params, spec=spec, env_params=env_params)
+
+
+class _Stopped(Exception):
+    """A background compile given up: the run it was for has stopped."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -61,7 +61,7 @@ def test_what_changes_the_program_changes_the_key_or_the_signature(tmp_path):
 
 def test_weak_and_strong_types_share_one_program(tmp_path):
     """A fresh env state has a weak-typed leaf that the same state restored from
-    a trainer state has not: a resumed run must load the fresh run's epoch."""
+    a trainer state has not: a resumed run must load the fresh run's programs."""
     weak, strong = jnp.full((3, 4), 0.5), jnp.asarray(np.full((3, 4), 0.5, np.float32))
     assert weak.weak_type and not strong.weak_type
     assert signature((weak, ARGS[1])) == signature((strong, ARGS[1]))
@@ -176,10 +176,13 @@ def test_a_tampered_executable_fails_its_checksum_and_is_compiled_again(tmp_path
 def test_programs_of_another_environment_are_dropped_and_write_failures_only_warn(tmp_path):
     stale = tmp_path / "f-0123456789abcdef-feedface.bin"  # the same program from older code
     stale.write_bytes(b"old")
-    other = tmp_path / "g-0123456789abcdef-feedface.bin"  # another program: kept
-    other.write_bytes(b"old")
-    ProgramCache(tmp_path).compiled("f", f, ARGS, {})
-    assert not stale.exists() and other.exists() and len(list(tmp_path.glob("f-*.bin"))) == 1
+    gone = tmp_path / "epoch-0123456789abcdef-feedface.bin"  # a program older code had: dropped too
+    gone.write_bytes(b"old")
+    cache = ProgramCache(tmp_path)
+    cache.compiled("g", jax.jit(lambda x: x + 1), (jnp.ones(2),), {})  # this environment's: kept
+    cache.compiled("f", f, ARGS, {})
+    assert not stale.exists() and not gone.exists()
+    assert len(list(tmp_path.glob("f-*.bin"))) == 1 and len(list(tmp_path.glob("g-*.bin"))) == 1
     blocked = tmp_path / "a-file"
     blocked.write_text("not a directory")
     cache = ProgramCache(blocked / "programs")

@@ -81,7 +81,7 @@ def test_load_run_reproduces_the_trained_policy_exactly(trained):
     assert again["episodes"] == result.summary["episodes"] == SMALL["eval_episodes"]
 
 
-def test_compiler_options_change_no_bit_of_the_programs_that_use_them(trained):
+def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     """train() compiles the programs that step the envs with CPU_COMPILER_OPTIONS
     (cheaper compiles). The initialisation and the evaluator must compute what
     XLA's defaults compute (the reset and PPO's collect step round some env
