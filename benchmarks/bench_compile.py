@@ -33,8 +33,8 @@ import numpy as np  # noqa: E402
 
 from benchmarks._common import machine, save_json  # noqa: E402
 from dronegates_jax import training as T  # noqa: E402
-from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training  # noqa: E402
-from dronegates_jax.ppo_loop import AXIS, PPOLoop, PPOSettings  # noqa: E402
+from dronegates_jax.brax_env import DroneGatesEnv  # noqa: E402
+from dronegates_jax.ppo_loop import AXIS, PPOSettings  # noqa: E402
 
 VARIANTS = {"xla_defaults": None, "cpu_compiler_options": T.CPU_COMPILER_OPTIONS}
 
@@ -55,14 +55,10 @@ def programs(config: T.TrainConfig):
     env = DroneGatesEnv(env_params)
     settings = PPOSettings.from_spec(spec)
     epochs, per_epoch = T.plan_epochs(config, spec)
-    def make_loop():
-        return PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, T.network_factory(spec),
-                       config.num_envs, config.devices, per_epoch,
-                       anneal_env_steps=epochs * per_epoch * settings.env_steps_per_training_step)
-
+    anneal = epochs * per_epoch * settings.env_steps_per_training_step
     # one loop makes the inputs, the other the programs measured: JAX would
     # otherwise hand back what the first compiled
-    inputs, loop = make_loop(), make_loop()
+    inputs, loop = (T.make_loop(spec, env, config.num_envs, config.devices, per_epoch, anneal) for _ in range(2))
     key = jax.random.PRNGKey(config.seed)
     first = inputs._first(key)
     state = inputs.init(config.seed)

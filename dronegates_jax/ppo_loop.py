@@ -189,12 +189,11 @@ class PPOLoop:
                 raise ValueError("a ProgramCache needs a description of the env and the network")
             described = {**description, "loop": {**dataclasses.asdict(s), "num_envs": num_envs, "devices": devices,
                                                  "anneal_env_steps": anneal_env_steps}}
-            options = compiler_options
-            self._first = LazyProgram(programs, "init", self._first, described, compiler_options=options)
-            self._reset = LazyProgram(programs, "reset", self._reset, described, compiler_options=options)
+            self._first = LazyProgram(programs, "init", self._first, described, compiler_options=compiler_options)
+            self._reset = LazyProgram(programs, "reset", self._reset, described, compiler_options=compiler_options)
             # the largest programs load in the background while init and reset run
             self._collect = LazyProgram(programs, "collect", self._collect, described, prefetch=True,
-                                        compiler_options=options)
+                                        compiler_options=compiler_options)
             self._learn = LazyProgram(programs, "learn", self._learn, described, prefetch=True)
 
     # -- the state ------------------------------------------------------------------

@@ -19,8 +19,8 @@ structure, shapes, dtypes, shardings) and the devices it was compiled for,
 checked before it is used, and a SHA-256 of the executable, checked before
 it is loaded. Change any of them and the program is compiled afresh; files
 from another environment (an older version of the code or libraries) are
-deleted when a program is stored. A file that cannot be read, fails its checksum or does not load
-is compiled again and rewritten (atomically). Writing is best effort: a cache
+deleted when a program is stored. A file that cannot be read, fails its
+checksum or does not load is compiled again and rewritten (atomically). Writing is best effort: a cache
 directory that cannot be written costs the next run its speed, never this
 run its result (a warning says so).
 

@@ -291,6 +291,18 @@ def plan_epochs(config: TrainConfig, spec: dict[str, Any]) -> tuple[int, int]:
     return best, per_epoch(best)
 
 
+def make_loop(spec: dict[str, Any], env, num_envs: int, devices: int, training_steps_per_epoch: int,
+              anneal_env_steps: int, **kwargs) -> PPOLoop:
+    """The PPO loop train() runs for the resolved preset ``spec`` over ``env``
+    (a DroneGatesEnv; vmapped and auto-reset here); ``kwargs`` are PPOLoop's
+    (programs, description, compiler_options)."""
+    from dronegates_jax.brax_env import wrap_for_training
+
+    return PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
+                   network_factory(spec), num_envs, devices, training_steps_per_epoch,
+                   anneal_env_steps=anneal_env_steps, **kwargs)
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainResult:
     summary: dict[str, Any]  # also in summary.json
@@ -313,7 +325,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     On KeyboardInterrupt the last epoch's checkpoint stays loadable,
     summary.json records the interruption, and the KeyboardInterrupt is
     re-raised."""
-    from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
+    from dronegates_jax.brax_env import DroneGatesEnv
 
     t_start = time.perf_counter()
     spec = config.resolved()
@@ -348,10 +360,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     # for a fresh run or a trainer-state resume (the optimiser's step count
     # travels), the added steps for a parameters-only resume (a fresh count).
     anneal = planned if resume and not resume.trainer_state else total
-    loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), settings, network_factory(spec),
-                   config.num_envs, config.devices, per_epoch, anneal_env_steps=anneal, programs=programs,
-                   description={"spec": _jsonable(spec), "env_params": env_params_to_json(env_params)},
-                   compiler_options=options)
+    loop = make_loop(spec, env, config.num_envs, config.devices, per_epoch, anneal, programs=programs,
+                     description={"spec": _jsonable(spec), "env_params": env_params_to_json(env_params)},
+                     compiler_options=options)
     init_seed = config.seed
     if resume and resume.trainer_state:
         try:

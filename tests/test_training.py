@@ -86,10 +86,9 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     (cheaper compiles). The initialisation and the evaluator must compute what
     XLA's defaults compute (the reset and PPO's collect step round some env
     results differently: benchmarks/bench_compile.py)."""
-    from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
-    from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
+    from dronegates_jax.brax_env import DroneGatesEnv
     from dronegates_jax.program_cache import ProgramCache
-    from dronegates_jax.training import CPU_COMPILER_OPTIONS, network_factory
+    from dronegates_jax.training import CPU_COMPILER_OPTIONS, make_loop
 
     _, result = trained
     spec, env_params = result.spec, result.env_params
@@ -101,9 +100,7 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     env = DroneGatesEnv(env_params)
 
     def first(**kw):
-        loop = PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
-                       network_factory(spec), 256, 1, 1, anneal_env_steps=100_000, **kw)
-        return loop._first(jax.random.PRNGKey(1))
+        return make_loop(spec, env, 256, 1, 1, 100_000, **kw)._first(jax.random.PRNGKey(1))
 
     a = first()
     b = first(programs=ProgramCache(None), description={}, compiler_options=CPU_COMPILER_OPTIONS)
