@@ -18,11 +18,12 @@ _ATTRS = {
     "EnvParams": "dronegates_jax.params", "OBS_MODES": "dronegates_jax.params", "PATTERNS": "dronegates_jax.params",
     "EnvState": "dronegates_jax.env", "reset": "dronegates_jax.env", "step": "dronegates_jax.env",
     "OBS_SIZE": "dronegates_jax.env", "OUTCOMES": "dronegates_jax.env",
+    "SCENARIOS": "dronegates_jax.scenarios",
     "load_run": "dronegates_jax.run_folder", "evaluate": "dronegates_jax.evaluation",
 }
 _SUBMODULES = ("imm", "env", "gates", "geometry", "params", "trajectory", "evaluation", "training", "ppo_loop",
                "networks", "run_folder", "brax_env",
-               "gym_env", "plots", "figures", "scripted", "io", "cli")
+               "gym_env", "plots", "figures", "scripted", "io", "cli", "scenarios")
 
 __all__ = sorted(_ATTRS) + ["ACTION_SIZE", "imm"]
 
