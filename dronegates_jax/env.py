@@ -17,12 +17,15 @@ from flax import struct
 from dronegates_jax import gates as gates_lib
 from dronegates_jax import imm, trajectory
 from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
-from dronegates_jax.params import EnvParams
+from dronegates_jax.params import HORIZON_GRID, EnvParams
 
 OBS_SIZE = 19
 """Length of the observation vector, the same in every observation mode."""
 CROSSING_OFFSET = slice(12, 15)
 """Observation slots of the predicted crossing point minus the drone (x, y, z), as 2 * m / box."""
+HORIZON, GATES_PASSED = 15, 16
+"""Observation slots of the crossing time (steps / max_horizon) and of the
+gates passed (/ number of gates)."""
 
 OUTCOMES = ("running", "success", "boundary", "missed_gate", "timeout", "infeasible")
 """Values of ``info["outcome"]`` / ``state.outcome``, by index."""
@@ -70,10 +73,12 @@ def filter_config(params: EnvParams) -> imm.IMMConfig | None:
     common = dict(meas_std=jnp.maximum(params.meas_noise_std, 1e-3),
                   init_std=params.imm_init_std, dt=params.dt)
     if params.obs_mode == "imm":
-        return imm.IMMConfig(transition=params.imm_transition, init_mode_probs=jnp.full(2, 0.5, jnp.float32),
-                             process_noise=jnp.stack([params.imm_q_cv, params.imm_q_ca]), **common)
+        M = len(params.imm_models)
+        return imm.IMMConfig(transition=params.imm_transition, init_mode_probs=jnp.full(M, 1.0 / M, jnp.float32),
+                             process_noise=params.imm_q, rates=params.imm_rates, models=tuple(params.imm_models),
+                             **common)
     if params.obs_mode == "cv":
-        return imm.IMMConfig.cv_only(q=params.imm_q_cv, **common)
+        return imm.IMMConfig.cv_only(q=params.cv_q, **common)
     return None
 
 
@@ -103,7 +108,12 @@ def _lateral_potential(state: EnvState, params: EnvParams) -> jax.Array:
     return -params.shaping_lateral * gap
 
 
-def horizon(state: EnvState, params: EnvParams) -> jax.Array:
+def _active_target_x(state: EnvState, params: EnvParams) -> jax.Array:
+    idx = jnp.minimum(state.gates_passed, params.num_gates - 1)
+    return jnp.where(state.gates_passed >= params.num_gates, params.end_x, params.gate_x[idx])
+
+
+def paper_horizon(state: EnvState, params: EnvParams) -> jax.Array:
     """Algorithm 2: t_to_gate = round(distance to the gate / average speed), in
     steps, capped at max_horizon. Average speed = path length / steps, or the
     full commanded speed before the first step."""
@@ -114,21 +124,88 @@ def horizon(state: EnvState, params: EnvParams) -> jax.Array:
     return jnp.clip(k, 0.0, params.max_horizon)
 
 
+def reach_excess(k: jax.Array, centre: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
+    """Steps the drone lacks to be at ``centre`` (..., 2) m [y, z] on the active
+    gate's plane after ``k`` (...) steps, flying at full speed on each axis:
+    max over x, y, z of (distance on that axis / distance per step) - k.
+    <= 0 where it can be there in time."""
+    per_step = params.v_max * params.drone_speed_mult * params.dt  # (3,) m a step
+    dx = jnp.maximum(_active_target_x(state, params) - state.pos[0], 0.0)
+    lateral = jnp.max(jnp.abs(centre - state.pos[1:]) / per_step[1:], axis=-1)
+    lateral = jnp.where(state.gates_passed >= params.num_gates, 0.0, lateral)  # the end: x only
+    need = jnp.maximum(dx / per_step[0], lateral)
+    return need - k
+
+
+def intercept(path: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
+    """The crossing time (steps) for predicted centres ``path`` (K, 2), one per
+    k = 0..K-1 steps ahead: the earliest k <= max_horizon at which the drone,
+    within its speed limits on each axis, can be on the gate's plane at the
+    predicted centre (``reach_excess`` <= 0); where no k is, the one it misses
+    by the fewest steps."""
+    ks = jnp.arange(path.shape[0], dtype=jnp.float32)
+    excess = jnp.where(ks <= params.max_horizon, reach_excess(ks, path, state, params), jnp.inf)
+    feasible = excess <= 0.0
+    return jnp.where(jnp.any(feasible), jnp.argmax(feasible), jnp.argmin(excess)).astype(jnp.float32)
+
+
+def _oracle_intercept(gate: gates_lib.GateState, state: EnvState, params: EnvParams):
+    """``intercept`` on the gate's true future centres, rolled forward one step
+    at a time until the first reachable one (or max_horizon): (k, centre)."""
+    kmax = jnp.minimum(params.max_horizon, HORIZON_GRID - 1)
+
+    def cond(c):
+        k, _, found, _, _, _ = c
+        return ~found & (k <= kmax)
+
+    def body(c):
+        k, g, _, k_best, ex_best, pos_best = c
+        ex = reach_excess(k, g.pos, state, params)
+        better = ex < ex_best
+        return (k + 1.0, gates_lib.step_one(g, params), ex <= 0.0, jnp.where(better, k, k_best),
+                jnp.minimum(ex, ex_best), jnp.where(better, g.pos, pos_best))
+
+    init = (jnp.zeros((), jnp.float32), gate, jnp.zeros((), bool), jnp.zeros((), jnp.float32),
+            jnp.full((), jnp.inf, jnp.float32), gate.pos)
+    _, _, _, k, _, pos = jax.lax.while_loop(cond, body, init)
+    return k, pos
+
+
+def _predicted_path(state: EnvState, params: EnvParams) -> jax.Array:
+    """The mode's predicted centre (K, 2) k = 0..K-1 steps ahead (imm, cv, none)."""
+    if params.obs_mode in ("imm", "cv"):
+        cfg = filter_config(params)
+        lo, hi = gates_lib.bounds(params)
+        # Gates never leave [lo, hi] and bounce off its edges: a prediction is
+        # folded back inside, as the gate itself would be.
+        return gates_lib.fold(imm.predict_path(state.filt, HORIZON_GRID, cfg), lo, hi)
+    return jnp.broadcast_to(state.meas, (HORIZON_GRID, 2))
+
+
 def _crossing_prediction(state: EnvState, params: EnvParams):
     """The gate centre (y, z) the observation predicts for the crossing time,
-    the true centre then, and the horizon k (steps)."""
-    k = horizon(state, params)
+    the true centre then, and the crossing time k (steps): ``intercept`` by
+    default, Algorithm 2's ``paper_horizon`` with ``horizon_mode="paper"``."""
     idx = jnp.minimum(state.gates_passed, params.num_gates - 1)
     active = jax.tree.map(lambda a: a[idx], state.gates)
-    truth = gates_lib.rollout_position(active, k, params)
-    lo, hi = gates_lib.bounds(params)
-    if params.obs_mode in ("imm", "cv"):
-        # Gates never leave [lo, hi], so neither may a prediction of one.
-        pred = jnp.clip(imm.predict(state.filt, k, filter_config(params)), lo, hi)
+    if params.horizon_mode == "paper":
+        k = paper_horizon(state, params)
+        truth = gates_lib.rollout_position(active, k, params)
+        lo, hi = gates_lib.bounds(params)
+        if params.obs_mode in ("imm", "cv"):
+            pred = gates_lib.fold(imm.predict(state.filt, k, filter_config(params)), lo, hi)
+        elif params.obs_mode == "oracle":
+            pred = truth
+        else:  # none: no prediction, the gate is assumed to stay where it was seen
+            pred = state.meas
     elif params.obs_mode == "oracle":
+        k, truth = _oracle_intercept(active, state, params)
         pred = truth
-    else:  # none: no prediction, the gate is assumed to stay where it was seen
-        pred = state.meas
+    else:
+        path = _predicted_path(state, params)
+        k = intercept(path, state, params)
+        pred = path[k.astype(jnp.int32)]
+        truth = gates_lib.rollout_position(active, k, params)
     done_all = state.gates_passed >= params.num_gates
     pred = jnp.where(done_all, state.pos[1:], pred)
     truth = jnp.where(done_all, state.pos[1:], truth)

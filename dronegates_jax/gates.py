@@ -163,7 +163,16 @@ def _reflect(pos, unit, accel, lo, hi):
     return jnp.clip(pos, lo, hi), unit * flip, accel * flip
 
 
-def _step_one(gate: GateState, params: EnvParams) -> GateState:
+def fold(p: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
+    """Folds positions p (..., 2) back into [lo, hi] as elastic bounces at its
+    edges would (a triangle wave); p inside is unchanged."""
+    span = hi - lo
+    u = jnp.mod(p - lo, 2.0 * span)
+    return lo + span - jnp.abs(u - span)
+
+
+def step_one(gate: GateState, params: EnvParams) -> GateState:
+    """Advance one gate (unbatched leaves) by one time step."""
     lo, hi = bounds(params)
     s, dt = speed(params), params.dt
     # bounce / manoeuvre: integrate in units of s, then bounce.
@@ -192,14 +201,14 @@ def _step_one(gate: GateState, params: EnvParams) -> GateState:
 
 def step(gates: GateState, params: EnvParams) -> GateState:
     """Advance every gate by one time step ``params.dt``."""
-    return jax.vmap(_step_one, in_axes=(0, None))(gates, params)
+    return jax.vmap(step_one, in_axes=(0, None))(gates, params)
 
 
 def rollout_position(gate: GateState, k: jax.Array, params: EnvParams, k_max: int | None = None) -> jax.Array:
     """True centre (2,) of one gate after k more steps (k traced; the loop runs
     k times, ``k_max`` caps it)."""
     def body(_, g):
-        return _step_one(g, params)
+        return step_one(g, params)
     k = jnp.asarray(k, jnp.int32)
     if k_max is not None:
         k = jnp.minimum(k, k_max)

@@ -6,9 +6,20 @@ Joseph-form, symmetrised covariance, ``_log_likelihood``), mode probabilities
 mixed in log space, and the models stacked on a leading axis ``M``.
 
 State vector (all models): ``x = [y, z, vy, vz, ay, az]`` in m, m/s, m/s^2.
-The constant-velocity (CV) model lives in the same 6-dim space with its
-acceleration rows zeroed, so mixing with the constant-acceleration (CA) model is
-defined (filterpy's advice).
+Every model acts on each axis alike: ``F = F3 kron I2`` with a 3x3 ``F3`` over
+(position, velocity, acceleration) of one axis, so the models are written as
+``F3(t)``, the exact transition over ``t`` seconds. Models (``MODELS``):
+
+- ``cv``: constant velocity; the acceleration rows are zeroed, so mixing with
+  the 3rd-order models is defined (filterpy's advice). The paper's pair, with ``ca``.
+- ``ca``: constant acceleration (eq. 12-13).
+- ``singer``: Singer's manoeuvring target, an acceleration that decays as
+  exp(-rate t) (rate in 1/s): over a long horizon it adds a velocity of
+  acceleration / rate instead of growing without bound as CA does.
+- ``harmonic``: motion about a fixed centre at angular rate ``rate`` (rad/s),
+  acceleration = -rate^2 (position - centre), i.e. d(acc)/dt = -rate^2 velocity:
+  a circle or a sinusoid, with the centre implied by the state
+  (position + acceleration / rate^2).
 
 Transition-matrix convention: ``transition[i, j] = P(model j at k+1 | model i at k)``,
 row = from, column = to; each row sums to 1 (eq. 14).
@@ -25,8 +36,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-MODELS = ("cv", "ca")
+from dronegates_jax.params import FILTER_MODELS
+
+MODELS = FILTER_MODELS
 DIM_X, DIM_Z = 6, 2
+_RATE_FLOOR = 1e-4  # 1/s or rad/s: the closed forms below divide by the rate
 
 
 @struct.dataclass
@@ -45,13 +59,23 @@ class IMMConfig:
     init_std: jax.Array = struct.field(
         default_factory=lambda: np.asarray([0.5, 0.05, 0.001], np.float32))  # prior std (pos, vel, acc)
     dt: jax.Array = struct.field(default_factory=lambda: np.float32(1.0))  # s
-    models: tuple[str, ...] = struct.field(pytree_node=False, default=MODELS)
+    models: tuple[str, ...] = struct.field(pytree_node=False, default=("cv", "ca"))
+    # (M,) each model's rate: singer 1/s, harmonic rad/s; unused by cv and ca (None: zeros)
+    rates: jax.Array | None = None
+    # How ``predict`` looks ahead: "switching" (the models keep switching by
+    # ``transition`` over the horizon) or "frozen" (the paper's: each model
+    # extrapolated alone, weighted by today's mode probabilities).
+    prediction: str = struct.field(pytree_node=False, default="switching")
 
     @classmethod
     def cv_only(cls, q: float = 1e-5, **kwargs) -> "IMMConfig":
         """A single constant-velocity Kalman filter (M = 1), the ``cv`` ablation."""
         return cls(transition=jnp.ones((1, 1)), init_mode_probs=jnp.ones(1),
                    process_noise=jnp.reshape(jnp.asarray(q), (1,)), models=("cv",), **kwargs)
+
+    def rate(self, i: int) -> jax.Array:
+        """Model i's rate (0 where ``rates`` is None)."""
+        return jnp.zeros(()) if self.rates is None else jnp.asarray(self.rates)[i]
 
 
 @struct.dataclass
@@ -68,36 +92,67 @@ class IMMState:
 # --- model matrices ------------------------------------------------------------
 
 
-def _transition_matrix(kind: str, dt: jax.Array) -> jax.Array:
-    """F (6, 6) of one model for a step of ``dt`` seconds (dt may be traced)."""
+def _series_or(x: jax.Array, small: jax.Array, exact) -> jax.Array:
+    """exact(x) where |x| is not small, else the series ``small`` (float32 cancellation)."""
+    tiny = jnp.abs(x) < 1e-2
+    return jnp.where(tiny, small, exact(jnp.where(tiny, 1.0, x)))
+
+
+def _f3(kind: str, rate: jax.Array, t: jax.Array) -> list[list]:
+    """The 3x3 per-axis transition F3 of one model over t seconds (t, rate may
+    be traced), as nested lists whose structural zeros and ones are Python
+    numbers (so that products with them vanish from the program).
+    F3(t1) F3(t2) = F3(t1 + t2) for every model but cv at t = 0 (its
+    acceleration row is zero, not one), so k steps are F3(k dt)."""
+    t = jnp.asarray(t)
+    if kind == "cv":  # y += t vy; acceleration forgotten (rows zeroed)
+        return [[1.0, t, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]
+    if kind == "ca":  # eq. 12-13
+        return [[1.0, t, 0.5 * t * t], [0.0, 1.0, t], [0.0, 0.0, 1.0]]
+    r = jnp.maximum(jnp.asarray(rate, t.dtype), _RATE_FLOOR)
+    x = r * t
+    if kind == "singer":
+        decay = jnp.exp(-x)
+        # (x - 1 + e^-x) / r^2 and (1 - e^-x) / r, by series where x is small
+        pa = _series_or(x, t * t * (0.5 - x / 6.0 + x * x / 24.0), lambda y: (y + jnp.expm1(-y)) / (r * r))
+        va = _series_or(x, t * (1.0 - 0.5 * x + x * x / 6.0), lambda y: -jnp.expm1(-y) / r)
+        return [[1.0, t, pa], [0.0, 1.0, va], [0.0, 0.0, decay]]
+    if kind == "harmonic":
+        c, sn = jnp.cos(x), jnp.sin(x)
+        half = jnp.sin(0.5 * x)
+        return [[1.0, sn / r, 2.0 * half * half / (r * r)], [0.0, c, sn / r], [0.0, -r * sn, c]]
+    raise ValueError(f"unknown IMM model {kind!r}; use one of {MODELS}")
+
+
+def _noise_gain(kind: str, t: jax.Array) -> list:
+    """g of Q = q g g' per axis (Bar-Shalom's discrete white-noise models, as
+    filterpy's ``Q_discrete_white_noise``): cv, a piecewise-constant acceleration
+    of variance q (m/s^2)^2; the third-order models, a piecewise-constant
+    acceleration increment of variance q (m/s^2)^2 per step."""
+    return [0.5 * t * t, t, 0.0] if kind == "cv" else [0.5 * t * t, t, 1.0]
+
+
+def _as_matrix(rows, dtype) -> jax.Array:
+    return jnp.stack([jnp.stack([jnp.asarray(v, dtype) for v in row]) for row in rows])
+
+
+def _transition_matrix(kind: str, rate: jax.Array, dt: jax.Array) -> jax.Array:
+    """F (6, 6) of one model for a step of ``dt`` seconds."""
     dt = jnp.asarray(dt)
-    i2, z2 = jnp.eye(2, dtype=dt.dtype), jnp.zeros((2, 2), dt.dtype)
-    if kind == "cv":  # y += dt vy; acceleration forgotten (rows zeroed)
-        rows = [[i2, dt * i2, z2], [z2, i2, z2], [z2, z2, z2]]
-    elif kind == "ca":  # eq. 12-13
-        rows = [[i2, dt * i2, 0.5 * dt**2 * i2], [z2, i2, dt * i2], [z2, z2, i2]]
-    else:
-        raise ValueError(f"unknown IMM model {kind!r}; use one of {MODELS}")
-    return jnp.block(rows)
+    return jnp.kron(_as_matrix(_f3(kind, rate, dt), dt.dtype), jnp.eye(2, dtype=dt.dtype))
 
 
 def _process_noise(kind: str, q: jax.Array, dt: jax.Array) -> jax.Array:
-    """Q (6, 6), per axis q * g g' (Bar-Shalom's discrete white-noise models, the
-    same as filterpy's ``Q_discrete_white_noise``): CV, a piecewise-constant
-    acceleration of variance q (m/s^2)^2; CA, a piecewise-constant acceleration
-    increment of variance q (m/s^2)^2 per step."""
-    if kind == "cv":
-        g = jnp.stack([0.5 * dt**2, dt, 0.0 * dt])
-    else:
-        g = jnp.stack([0.5 * dt**2, dt, 1.0 + 0.0 * dt])
-    block = q * jnp.outer(g, g)  # (3, 3) over (pos, vel, acc) of one axis
-    return jnp.kron(block, jnp.eye(2, dtype=block.dtype))
+    """Q (6, 6) of one model: q * g g' per axis (see ``_noise_gain``)."""
+    dt = jnp.asarray(dt)
+    g = jnp.stack([jnp.asarray(v, dt.dtype) for v in _noise_gain(kind, dt)])
+    return jnp.kron(q * jnp.outer(g, g), jnp.eye(2, dtype=dt.dtype))
 
 
 def model_matrices(cfg: IMMConfig) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """F (M, 6, 6), Q (M, 6, 6), H (2, 6), R (2, 2) for ``cfg.models``."""
     dt = jnp.asarray(cfg.dt)
-    F = jnp.stack([_transition_matrix(k, dt) for k in cfg.models])
+    F = jnp.stack([_transition_matrix(k, cfg.rate(i), dt) for i, k in enumerate(cfg.models)])
     Q = jnp.stack([_process_noise(k, cfg.process_noise[i], dt) for i, k in enumerate(cfg.models)])
     H = jnp.eye(DIM_Z, DIM_X, dtype=F.dtype)
     R = jnp.asarray(cfg.meas_std, F.dtype) ** 2 * jnp.eye(DIM_Z, dtype=F.dtype)
@@ -116,24 +171,22 @@ def _symmetrize(P: jax.Array) -> jax.Array:
     return 0.5 * (P + jnp.swapaxes(P, -1, -2))
 
 
-def _apply_F(X: jax.Array, kind: str, dt: jax.Array, axis: int) -> jax.Array:
+def _apply_F(X: jax.Array, F3: list[list], axis: int) -> jax.Array:
     """F X along ``axis`` (of size 6) without forming F: F = F3 kron I2 acts on
     the (position, velocity, acceleration) blocks of two entries each."""
-    block = lambda i: jax.lax.slice_in_dim(X, 2 * i, 2 * i + 2, axis=axis)  # noqa: E731
-    p, v, a = block(0), block(1), block(2)
-    if kind == "cv":
-        parts = [p + dt * v, v, jnp.zeros_like(a)]
-    elif kind == "ca":
-        parts = [p + dt * v + (0.5 * dt * dt) * a, v + dt * a, a]
-    else:
-        raise ValueError(f"unknown IMM model {kind!r}; use one of {MODELS}")
+    blocks = [jax.lax.slice_in_dim(X, 2 * i, 2 * i + 2, axis=axis) for i in range(3)]
+    parts = []
+    for row in F3:
+        terms = [b if isinstance(f, float) and f == 1.0 else f * b
+                 for f, b in zip(row, blocks) if not (isinstance(f, float) and f == 0.0)]
+        parts.append(sum(terms[1:], terms[0]) if terms else jnp.zeros_like(blocks[0]))
     return jnp.concatenate(parts, axis=axis)
 
 
-def _predict(m: jax.Array, P: jax.Array, kind: str, dt: jax.Array, Q: jax.Array):
+def _predict(m: jax.Array, P: jax.Array, F3: list[list], Q: jax.Array):
     """One model's prior F m, F P F' + Q: (6,), (6, 6)."""
-    FP = _apply_F(P, kind, dt, axis=-2)
-    return _apply_F(m, kind, dt, axis=-1), _symmetrize(_apply_F(FP, kind, dt, axis=-1) + Q)
+    FP = _apply_F(P, F3, axis=-2)
+    return _apply_F(m, F3, axis=-1), _symmetrize(_apply_F(FP, F3, axis=-1) + Q)
 
 
 def _cholesky2(S: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -242,7 +295,7 @@ def step(state: IMMState, z: jax.Array, cfg: IMMConfig, has_measurement: jax.Arr
     has = jnp.asarray(has_measurement)
     means, covs, ll = [], [], []
     for i, kind in enumerate(cfg.models):
-        m_pred, P_pred = _predict(means0[i], covs0[i], kind, dt, Q[i])
+        m_pred, P_pred = _predict(means0[i], covs0[i], _f3(kind, cfg.rate(i), dt), Q[i])
         m_post, P_post, lik = _condition_on(m_pred, P_pred, R, z)
         means.append(jnp.where(has, m_post, m_pred))
         covs.append(jnp.where(has, P_post, P_pred))
@@ -262,15 +315,66 @@ def estimate(state: IMMState) -> tuple[jax.Array, jax.Array]:
     return x, _symmetrize(P)
 
 
+def _per_axis_chain(cfg: IMMConfig, dtype) -> jax.Array:
+    """G (3M, 3M): one predict-only IMM cycle on the probability-weighted means
+    y_j = mu_j m_j of one axis (blocks (position, velocity, acceleration) per
+    model). Mixing then predicting without a measurement maps them linearly:
+    y_j' = F3_j sum_i T_ij y_i (the mixing weights' normaliser cancels), so k
+    cycles are G^k and the combined mean is the sum of the y_j."""
+    T = jnp.asarray(cfg.transition, dtype)
+    dt = jnp.asarray(cfg.dt, dtype)
+    rows = []
+    for j, kind in enumerate(cfg.models):
+        F3 = _as_matrix(_f3(kind, cfg.rate(j), dt), dtype)
+        rows.append(jnp.concatenate([T[i, j] * F3 for i in range(len(cfg.models))], axis=1))
+    return jnp.concatenate(rows, axis=0)
+
+
+def weighted_means(state: IMMState) -> jax.Array:
+    """(3M, 2): mu_j m_j, one (position, velocity, acceleration) row block per
+    model, columns y, z: what ``prediction_table`` applies to."""
+    y = state.mode_probs[:, None] * state.means  # (M, 6)
+    return jnp.reshape(y, (-1, DIM_Z))
+
+
+def prediction_table(cfg: IMMConfig, num_steps: int, dtype=jnp.float32) -> jax.Array:
+    """H (num_steps, 3M) with ``H[k] @ weighted_means(state)`` the predicted
+    centre (2,) k steps ahead (``predict``), for k = 0..num_steps-1 (static).
+    It depends on ``cfg`` alone, so a batch of filters shares one table."""
+    M = len(cfg.models)
+    if cfg.prediction == "frozen":  # row 0 of each model's F3(k dt)
+        ts = jnp.arange(num_steps, dtype=dtype) * jnp.asarray(cfg.dt, dtype)
+        return jnp.stack([jnp.broadcast_to(jnp.asarray(v, dtype), ts.shape)
+                          for i, kind in enumerate(cfg.models) for v in _f3(kind, cfg.rate(i), ts)[0]], axis=-1)
+    G = _per_axis_chain(cfg, dtype)
+    h0 = jnp.tile(jnp.asarray([1.0, 0.0, 0.0], dtype), M)  # sums the models' positions
+    # h_k = h0 G^k, the powers by prefix products (log depth, no num_steps-long loop)
+    powers = jax.lax.associative_scan(lambda a, b: b @ a, jnp.broadcast_to(G, (num_steps - 1, 3 * M, 3 * M)))
+    return jnp.concatenate([h0[None], jnp.einsum("c,kcd->kd", h0, powers)], axis=0)
+
+
+def predict_path(state: IMMState, num_steps: int, cfg: IMMConfig) -> jax.Array:
+    """Predicted gate centres (num_steps, 2), k = 0..num_steps-1 steps ahead
+    (``predict`` for every k at once; num_steps static)."""
+    return prediction_table(cfg, num_steps, state.means.dtype) @ weighted_means(state)
+
+
 def predict(state: IMMState, k: jax.Array, cfg: IMMConfig) -> jax.Array:
     """Predicted gate centre (y, z), shape (2,), ``k`` steps ahead (k traced,
     not static; k = 0 gives the current combined estimate).
 
-    Each model's mean is propagated with its own k-step transition (for these
-    kinematic models F(dt)^k = F(k dt) exactly, so no loop is needed) and the
-    results are weighted by the current mode probabilities."""
+    "switching" (default): k predict-only IMM cycles (mix, predict, no update),
+    so a model's share of the prediction flows to the others over the horizon
+    as ``transition`` says (a CA manoeuvre is expected to end). "frozen" (the
+    paper's): each model's mean propagated with its own k-step transition (for
+    these models F(dt)^k = F(k dt) exactly) and weighted by the current mode
+    probabilities."""
     dtype = state.means.dtype
+    if cfg.prediction == "switching":
+        G = _per_axis_chain(cfg, dtype)
+        y = jax.lax.fori_loop(0, jnp.asarray(k, jnp.int32), lambda _, y: G @ y, weighted_means(state))
+        return jnp.sum(y.reshape(-1, 3, DIM_Z)[:, 0], axis=0)
     dt_k = (jnp.asarray(k, dtype) * jnp.asarray(cfg.dt, dtype)).astype(dtype)
-    pos = jnp.stack([_apply_F(state.means[i], kind, dt_k, axis=-1)[:DIM_Z]
+    pos = jnp.stack([_apply_F(state.means[i], _f3(kind, cfg.rate(i), dt_k)[:1], axis=-1)
                      for i, kind in enumerate(cfg.models)])  # (M, 2)
     return jnp.sum(state.mode_probs[:, None] * pos, axis=0)

@@ -20,9 +20,17 @@ import numpy as np
 from flax import struct
 
 OBS_MODES = ("imm", "cv", "none", "oracle")
+HORIZON_MODES = ("intercept", "paper")
+"""Crossing-time rules (``EnvParams.horizon_mode``): the intercept (default) or Algorithm 2."""
+HORIZON_GRID = 128
+"""The intercept rule searches crossing times 0..HORIZON_GRID-1 steps (a static
+size); ``max_horizon`` must stay below it."""
 """Observation modes: the IMM prediction (the paper), one constant-velocity
 Kalman filter, no prediction (the current measured gate position stands in for
 it), and an oracle (the true gate position at the predicted crossing time)."""
+
+FILTER_MODELS = ("cv", "ca", "singer", "harmonic")
+"""Motion models the IMM can hold (imm.py explains each)."""
 
 PATTERNS = ("static", "bounce", "sinusoid", "circle", "manoeuvre")
 """Gate motion patterns, in the order of ``EnvParams.pattern_probs``."""
@@ -75,12 +83,17 @@ class EnvParams:
     meas_noise_std: jax.Array = _f32(0.01)  # m, Gaussian on the gate centre
     meas_dropout: jax.Array = _f32(0.0)  # probability a measurement is missing
     max_horizon: jax.Array = _f32(100.0)  # steps, cap of Alg. 2's t_to_gate
-    # --- IMM (eq. 8-15) --------------------------------------------------------
+    # --- gate filters (eq. 8-15; imm.py) -------------------------------------------
+    # The IMM's models (static: they fix the filter's shapes), in imm.MODELS'
+    # names; the paper's pair is ("cv", "ca"). Per model: process noise q
+    # ((m/s^2)^2, see imm._noise_gain) and rate (singer 1/s, harmonic rad/s, 0
+    # for cv and ca); transition (M, M), row = from, column = to.
     imm_transition: jax.Array = struct.field(
         default_factory=lambda: np.asarray([[0.925, 0.075], [0.075, 0.925]], np.float32)
-    )  # (2, 2), row = from, column = to
-    imm_q_cv: jax.Array = _f32(1e-5)  # (m/s^2)^2 white-acceleration variance of CV
-    imm_q_ca: jax.Array = _f32(1e-7)  # (m/s^2)^2 per-step acceleration-increment variance of CA
+    )  # (M, M), row = from, column = to
+    imm_q: jax.Array = _f32(1e-5, 1e-7)  # (M,)
+    imm_rates: jax.Array = _f32(0.0, 0.0)  # (M,)
+    cv_q: jax.Array = _f32(1e-5)  # (m/s^2)^2, the single filter of obs_mode "cv"
     imm_init_std: jax.Array = _f32(0.5, 0.05, 0.001)  # prior std (m, m/s, m/s^2) at a gate change
     # --- reward (eq. 6) --------------------------------------------------------
     reward_gate: jax.Array = _f32(25.0)  # G_c
@@ -98,6 +111,10 @@ class EnvParams:
     check_feasibility: jax.Array = _f32(0.0)  # 1 = infeasible path is no success
     # --- static ---------------------------------------------------------------
     obs_mode: str = struct.field(pytree_node=False, default="imm")
+    # crossing time of the prediction: "intercept" (the earliest step the drone
+    # can be at the predicted centre, env.intercept) or "paper" (Algorithm 2)
+    horizon_mode: str = struct.field(pytree_node=False, default="intercept")
+    imm_models: tuple[str, ...] = struct.field(pytree_node=False, default=("cv", "ca"))
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -113,13 +130,19 @@ class EnvParams:
         with a one-line message naming the field and what to change."""
         if self.obs_mode not in OBS_MODES:
             _bad(f"obs_mode={self.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
+        if self.horizon_mode not in HORIZON_MODES:
+            _bad(f"horizon_mode={self.horizon_mode!r} is unknown; use one of {', '.join(HORIZON_MODES)}")
+        models = tuple(self.imm_models)
+        if not models or any(m not in FILTER_MODELS for m in models):
+            _bad(f"imm_models={list(models)} must name at least one of {', '.join(FILTER_MODELS)}")
+        M = len(models)
         v = {f.name: np.asarray(getattr(self, f.name), np.float64)
-             for f in dataclasses.fields(self) if f.name != "obs_mode"}
+             for f in dataclasses.fields(self) if f.metadata.get("pytree_node", True)}
         for name, arr in v.items():
             if not np.all(np.isfinite(arr)):
                 _bad(f"{name} must be finite, got {arr.tolist()}")
         shapes = {"box_size": (3,), "spawn_low": (3,), "spawn_high": (3,), "v_max": (3,),
-                  "pattern_probs": (len(PATTERNS),), "imm_transition": (2, 2),
+                  "pattern_probs": (len(PATTERNS),), "imm_transition": (M, M), "imm_q": (M,), "imm_rates": (M,),
                   "imm_init_std": (3,), "sinusoid_amp": (2,), "circle_radius": (2,),
                   "manoeuvre_interval": (2,)}
         for name, shape in shapes.items():
@@ -134,9 +157,11 @@ class EnvParams:
         for name in positive:
             if np.any(v[name] <= 0):
                 _bad(f"{name} must be > 0, got {v[name].tolist()}")
-        for name in ["gate_speed", "gate_speed_mult", "meas_noise_std", "imm_q_cv", "imm_q_ca"]:
+        for name in ["gate_speed", "gate_speed_mult", "meas_noise_std", "imm_q", "cv_q", "imm_rates"]:
             if np.any(v[name] < 0):
                 _bad(f"{name} must be >= 0, got {v[name].tolist()}")
+        if v["max_horizon"] > HORIZON_GRID - 1:
+            _bad(f"max_horizon={float(v['max_horizon'])} must be at most {HORIZON_GRID - 1} steps")
         if v["max_steps"] != math.floor(v["max_steps"]):
             _bad(f"max_steps must be a whole number, got {v['max_steps']}")
         if np.any(v["spawn_low"] < 0) or np.any(v["spawn_high"] > box) or np.any(v["spawn_low"] > v["spawn_high"]):
@@ -155,6 +180,9 @@ class EnvParams:
         p = v["pattern_probs"]
         if np.any(p < 0) or abs(p.sum() - 1) > 1e-4:
             _bad(f"pattern_probs={p.tolist()} must be >= 0 and sum to 1 (order: {', '.join(PATTERNS)})")
+        rated = [m for m, r in zip(models, v["imm_rates"]) if m in ("singer", "harmonic") and r <= 0]
+        if rated:
+            _bad(f"imm_rates must be > 0 for the {', '.join(rated)} model(s), got {v['imm_rates'].tolist()}")
         t = v["imm_transition"]
         if np.any(t < 0) or np.any(np.abs(t.sum(axis=1) - 1) > 1e-4):
             _bad(f"imm_transition={t.tolist()} must be >= 0 with each row (from-model) summing to 1")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dronegates_jax.env import CROSSING_OFFSET
+from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, HORIZON
 from dronegates_jax.params import EnvParams
 
 
@@ -21,8 +21,17 @@ def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.2
     plane before it has lined up."""
     box = jnp.asarray(params.box_size)
     offset = obs[..., CROSSING_OFFSET] * box / 2.0  # predicted crossing point - drone, m
-    vmax = jnp.asarray(params.v_max) * params.drone_speed_mult
-    lateral = jnp.clip(offset[..., 1:] / vmax[1:], -1.0, 1.0)
-    gap = jnp.linalg.norm(offset[..., 1:], axis=-1)
-    forward = jnp.where(gap > gap_slow, jnp.clip(1.0 - gap, 0.2, 1.0), 1.0)
+    per_step = jnp.asarray(params.v_max) * params.drone_speed_mult * params.dt  # m a step at full speed
+    lateral = jnp.clip(offset[..., 1:] / per_step[1:], -1.0, 1.0)
+    if params.horizon_mode == "paper":
+        gap = jnp.linalg.norm(offset[..., 1:], axis=-1)
+        forward = jnp.where(gap > gap_slow, jnp.clip(1.0 - gap, 0.2, 1.0), 1.0)
+    else:
+        # Reach the plane at the crossing time k the observation gives: the
+        # earliest step at which the predicted centre is within reach.
+        # (2 % early, so that float round-off does not leave the drone a hair
+        # short of the plane; full speed once every gate is passed.)
+        k = obs[..., HORIZON] * params.max_horizon
+        forward = jnp.clip(1.02 * offset[..., 0] / (jnp.maximum(k, 1.0) * per_step[0]), 0.0, 1.0)
+        forward = jnp.where(obs[..., GATES_PASSED] >= 1.0, 1.0, forward)
     return jnp.concatenate([forward[..., None], lateral], axis=-1)

@@ -10,6 +10,7 @@ import pytest
 import dronegates_jax as dg
 from dronegates_jax import env as env_lib
 from dronegates_jax import gates as gates_lib
+from dronegates_jax import imm
 from dronegates_jax.geometry import is_inside_boundaries
 
 from conftest import hand_state, jit_reset, jit_step, static_params, tree_allclose
@@ -175,7 +176,9 @@ def test_observation_modes_differ_only_in_the_prediction():
         for t in range(5):
             obs, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
         outs[mode] = np.asarray(obs)
-    pred_slots = np.r_[10:15, 18]
+    # the prediction, the crossing point, the crossing time (it depends on the
+    # prediction: env.intercept) and the shortfall
+    pred_slots = np.r_[10:16, 18]
     others = np.setdiff1d(np.arange(dg.OBS_SIZE), pred_slots)
     for mode in dg.OBS_MODES:
         np.testing.assert_allclose(outs[mode][others], outs["imm"][others], atol=1e-6)
@@ -194,6 +197,69 @@ def test_oracle_prediction_is_exact():
     for _ in range(k):
         g = gates_lib.step(g, p)
     np.testing.assert_allclose(g.pos[0], env_lib._crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
+
+
+# --- the crossing time, by hand ------------------------------------------------------
+
+
+def crossing(state, params):
+    pred, truth, k = env_lib._crossing_prediction(state, env_lib._as_jax(params))
+    return np.asarray(pred), np.asarray(truth), float(k)
+
+
+@pytest.mark.parametrize("mode", ["none", "oracle", "cv"])
+@pytest.mark.parametrize("pos, expect", [
+    ((1.5, 2.5, 1.5), 14.0),   # on the axis: 2 m of x at 0.15 m/s a step: 13.3 -> 14 steps
+    ((1.5, 0.5, 1.5), 20.0),   # 2 m lateral at 0.10 m/s a step outlasts the x distance
+    ((3.0, 2.5, 2.5), 10.0),   # 1 m in z at 0.10 m/s: 10 steps (x needs 3.3)
+    ((3.0, 2.5, 1.5), 4.0),    # x alone: 0.5 / 0.15 = 3.3 -> 4
+])
+def test_intercept_of_a_static_gate_by_hand(mode, pos, expect):
+    p = static_params(obs_mode=mode)
+    s = hand_state(p, pos)  # gate 0 static at x 3.5, (y, z) = (2.5, 1.5)
+    if mode == "cv":  # a filter that has just seen the gate: at rest, where it is
+        s = s.replace(filt=imm.init(jnp.asarray([2.5, 1.5]), env_lib.filter_config(env_lib._as_jax(p))))
+    pred, truth, k = crossing(s, p)
+    assert k == expect
+    np.testing.assert_allclose(truth, [2.5, 1.5], atol=1e-6)
+    np.testing.assert_allclose(pred, [2.5, 1.5], atol=1e-6)
+
+
+@pytest.mark.parametrize("dt", [1.0, 0.5])
+def test_intercept_of_a_moving_gate_by_hand(dt):
+    # Gate 0 bounces at 0.03 m/s in +y, starting 1 m to the drone's side: the
+    # drone (0.10 m/s laterally) can meet it once 1 + 0.03 t <= 0.10 t, t >= 14.29 s,
+    # while x needs 1.5 m / 0.15 m/s = 10 s. In steps: ceil(14.29 / dt).
+    p = static_params(obs_mode="oracle", dt=dt, pattern_probs=(0.0, 1.0, 0.0, 0.0, 0.0))
+    s = hand_state(p, (2.0, 1.5, 1.5))
+    g = s.gates.replace(pattern=jnp.full(3, gates_lib.BOUNCE, jnp.int32), pos=jnp.asarray([[2.5, 1.5]] * 3),
+                        unit=jnp.asarray([[1.0, 0.0]] * 3))
+    s = s.replace(gates=g)
+    pred, truth, k = crossing(s, p)
+    assert k == np.ceil(1.0 / 0.07 / dt)
+    np.testing.assert_allclose(pred, [2.5 + 0.03 * k * dt, 1.5], atol=1e-5)
+    # the paper's rule instead: round(distance / full commanded speed) before the first step
+    pp = p.replace(horizon_mode="paper")
+    _, _, k_paper = crossing(s, pp)
+    dist = np.hypot(1.5, 1.0)
+    assert k_paper == np.round(dist / np.hypot(0.15, np.hypot(0.1, 0.1)) / dt)
+
+
+def test_paper_horizon_uses_the_average_path_speed():
+    # Algorithm 2 after some flying: 3 m flown in 30 steps is 0.1 m/s average
+    p = static_params(horizon_mode="paper", max_horizon=127.0)
+    s = hand_state(p, (1.5, 2.5, 1.5), steps=30).replace(path_length=jnp.float32(3.0))
+    assert crossing(s, p)[2] == 20.0  # 2 m / 0.1 m/s
+    assert crossing(s, p.replace(max_horizon=15.0))[2] == 15.0  # capped
+
+
+def test_unreachable_gate_gives_the_least_missed_crossing_time():
+    # A gate 3 m to the side at x 3.5, the drone 0.1 m from its plane, with a
+    # 5 step horizon cap: no k <= 5 reaches it (30 steps of lateral flight); the
+    # least shortfall is at the cap.
+    p = static_params(obs_mode="none", max_horizon=5.0)
+    s = hand_state(p, (3.4, 0.6, 1.5), gate_yz=((3.6, 1.5),) * 3)
+    assert crossing(s, p)[2] == 5.0
 
 
 @pytest.mark.parametrize("offset, expect", [

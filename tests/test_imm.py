@@ -136,19 +136,52 @@ def test_transition_convention_row_is_from():
     np.testing.assert_allclose(np.asarray(state.mode_probs), np.array([0.25, 0.75]) @ cfg.transition, atol=1e-12)
 
 
-def test_predict_k_steps_equals_repeated_transition():
-    cfg = config64()
-    _, zs = manoeuvring_track(5, 40, 0.05)
+def filtered_state(cfg, seed=5, steps=40):
+    _, zs = manoeuvring_track(seed, steps, 0.05)
     state = imm.init(jnp.asarray(zs[0]), cfg)
     for z in zs[1:]:
         state = imm.step(state, jnp.asarray(z), cfg)
+    return state
+
+
+def test_frozen_prediction_is_each_model_extrapolated_alone():
+    # The paper's rule: sum_i mu_i (F_i^k m_i)[:2], with F_i the model matrices.
+    cfg = config64(prediction="frozen")
+    state = filtered_state(cfg)
     F = np.asarray(imm.model_matrices(cfg)[0])
     predict = jax.jit(imm.predict)  # k is traced: one compile for every k
+    path = np.asarray(imm.predict_path(state, 31, cfg))
     for k in [0, 1, 7, 30]:
         expect = sum(float(state.mode_probs[i]) * (np.linalg.matrix_power(F[i], k) @ np.asarray(state.means[i]))[:2]
                      for i in range(2))
         np.testing.assert_allclose(np.asarray(predict(state, k, cfg)), expect, atol=1e-9)
+        np.testing.assert_allclose(path[k], expect, atol=1e-9)
     assert predict._cache_size() == 1
+
+
+@pytest.mark.parametrize("models, rates", [(("cv", "ca"), None), (("cv", "singer", "harmonic"), [0.0, 0.4, 0.3])])
+def test_switching_prediction_is_filterpy_predicting_without_measurements(models, rates):
+    # k predict-only IMM cycles in filterpy (mix, predict; the mode
+    # probabilities become the predicted ones, as with a missing measurement),
+    # then its combined estimate.
+    M = len(models)
+    T = np.full((M, M), 0.1 / (M - 1))
+    np.fill_diagonal(T, 0.9)
+    cfg = config64(models=models, rates=None if rates is None else np.asarray(rates), transition=T,
+                   init_mode_probs=np.full(M, 1.0 / M), process_noise=np.full(M, 1e-5))
+    state = filtered_state(cfg)
+    path = np.asarray(imm.predict_path(state, 31, cfg))
+    predict = jax.jit(imm.predict)
+    for k in [0, 1, 7, 30]:
+        ref = filterpy_twin(state, cfg)
+        ref._compute_mixing_probabilities()
+        for _ in range(k):
+            ref.predict()
+            ref.mu = ref.cbar.copy()
+            ref._compute_mixing_probabilities()
+        ref._compute_state_estimate()
+        np.testing.assert_allclose(path[k], ref.x[:2], atol=1e-9)
+        np.testing.assert_allclose(np.asarray(predict(state, k, cfg)), ref.x[:2], atol=1e-9)
 
 
 def test_covariances_stay_symmetric_positive_definite_in_float32():

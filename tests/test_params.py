@@ -25,7 +25,9 @@ def test_defaults_are_the_papers_nominal_values():
 def test_every_number_is_a_leaf_and_not_weak_typed():
     p = dg.EnvParams().replace(drone_speed_mult=2, gate_speed_mult=1.5)
     leaves = jax.tree.leaves(p)
-    numeric = [f for f in dataclasses.fields(p) if f.name != "obs_mode"]
+    numeric = [f for f in dataclasses.fields(p) if f.metadata.get("pytree_node", True)]
+    assert {f.name for f in dataclasses.fields(p)} - {f.name for f in numeric} == {
+        "obs_mode", "horizon_mode", "imm_models"}
     assert len(leaves) == len(numeric) > 30
     for leaf in leaves:
         assert isinstance(leaf, np.ndarray | np.generic) and leaf.dtype == np.float32

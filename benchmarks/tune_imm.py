@@ -1,0 +1,177 @@
+"""Tune the gate filters' noises, rates and transition matrix by gradient descent.
+
+    python benchmarks/tune_imm.py [--scenario paper] [--gate-mults 1 3] [--models cv ca harmonic] [--steps 300]
+
+The filter is a differentiable JAX function, so its parameters are fitted
+(optax Adam on log-parameters and transition-matrix logits) to minimise the
+error of its prediction at the crossing time over the env's own gate motion:
+gate tracks drawn by ``gates.sample``/``gates.step`` for the scenario's
+pattern mix at each gate speed, measured as the env measures them (noise,
+dropout), the filter started from one measurement at a random point of the
+track (a gate change), and at every step of a window of L steps (L drawn in
+[10, 30], the approach to a gate) the prediction L - j steps ahead compared
+with the true centre at the window's end, folded into the gate bounds as the
+env folds it. The ``cv`` mode's single filter is fitted the same way, so
+the comparison is always against the best-tuned CV filter.
+
+Prints the fitted values (as EnvParams fields) and the error per pattern before
+and after, beside no prediction; saves benchmarks/results/tune_imm_<scenario>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+
+import dronegates_jax as dg  # noqa: E402
+from dronegates_jax import gates as gates_lib  # noqa: E402
+from dronegates_jax import imm  # noqa: E402
+from dronegates_jax.env import filter_config  # noqa: E402
+
+PRE, WINDOW, L_RANGE = 40, 31, (10, 30)
+
+
+def tracks(params: dg.EnvParams, key: jax.Array, n: int, pattern: int):
+    """n windows of one pattern: measurements z (n, W, 2), their validity
+    (n, W), the true centres (n, W, 2) and the crossing step L (n,)."""
+    probs = np.zeros(len(dg.PATTERNS), np.float32)
+    probs[pattern] = 1.0
+    p = params.replace(pattern_probs=probs)
+    k_course, k_start, k_len, k_noise = jax.random.split(key, 4)
+
+    def one(k):
+        g = jax.tree.map(lambda a: a[0], gates_lib.sample(k, p))
+
+        def body(g, _):
+            g = gates_lib.step_one(g, p)
+            return g, g.pos
+
+        return jax.lax.scan(body, g, None, PRE + WINDOW)[1]
+
+    truth_all = jax.vmap(one)(jax.random.split(k_course, n))        # (n, PRE + W, 2)
+    t0 = jax.random.randint(k_start, (n,), 0, PRE + 1)
+    idx = t0[:, None] + jnp.arange(WINDOW)[None]
+    truth = jnp.take_along_axis(truth_all, idx[..., None], axis=1)  # (n, W, 2)
+    u = jax.random.uniform(k_noise, (n, WINDOW, 3), minval=jnp.finfo(jnp.float32).tiny)
+    noise = jnp.sqrt(-2.0 * jnp.log(u[..., :1])) * jnp.concatenate(
+        [jnp.cos(2 * jnp.pi * u[..., 1:2]), jnp.sin(2 * jnp.pi * u[..., 1:2])], -1)
+    z = truth + params.meas_noise_std * noise
+    valid = (u[..., 2] >= params.meas_dropout).at[:, 0].set(True)   # a new gate is always seen
+    L = jax.random.randint(k_len, (n,), L_RANGE[0], L_RANGE[1] + 1)
+    return z, valid, truth, L
+
+
+def window_errors(cfg: imm.IMMConfig | None, params: dg.EnvParams, z, valid, truth, L):
+    """Mean distance (n,) between the prediction at each step j < L and the
+    true centre at step L, and the mean mode probabilities (n, M) over those steps."""
+    lo, hi = gates_lib.bounds(params)
+    steps = jnp.arange(WINDOW)
+    target = jnp.take_along_axis(truth, L[:, None, None], axis=1)[:, 0]   # (n, 2)
+    mask = steps[None] < L[:, None]                                        # (n, W)
+
+    if cfg is None:  # no prediction: the last valid measurement
+        def hold(last, zv):
+            zj, vj = zv
+            last = jnp.where(vj[:, None], zj, last)
+            return last, last
+        _, pred = jax.lax.scan(hold, z[:, 0], (jnp.swapaxes(z, 0, 1), jnp.swapaxes(valid, 0, 1)))
+        pred = jnp.swapaxes(pred, 0, 1)
+        probs = jnp.zeros(z.shape[:2] + (0,))
+    else:
+        table = imm.prediction_table(cfg, WINDOW, z.dtype)  # (W, 3M), shared by every window
+
+        def run(zs, vs, Lw):
+            s0 = imm.init(zs[0], cfg)
+
+            def body(s, x):
+                zj, vj, j = x
+                s = jax.lax.cond(j == 0, lambda: s, lambda: imm.step(s, zj, cfg, vj))
+                horizon = jnp.maximum(Lw - j, 0)
+                pred = table[horizon] @ imm.weighted_means(s)
+                return s, (gates_lib.fold(pred, lo, hi), s.mode_probs)
+
+            return jax.lax.scan(body, s0, (zs, vs, steps))[1]
+
+        pred, probs = jax.vmap(run)(z, valid, L)
+    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
+    w = mask / jnp.sum(mask, axis=1, keepdims=True)
+    return jnp.sum(err * w, axis=1), jnp.einsum("nw,nwm->nm", w, probs)
+
+
+# --- parameters <-> EnvParams -------------------------------------------------------
+
+
+def to_theta(params: dg.EnvParams, mode: str) -> dict:
+    if mode == "cv":
+        return {"log_q": jnp.log(jnp.reshape(params.cv_q, (1,)))}
+    T = jnp.asarray(params.imm_transition)
+    rates = jnp.asarray(params.imm_rates)
+    return {"log_q": jnp.log(jnp.asarray(params.imm_q)), "logits": jnp.log(T),
+            "log_rates": jnp.log(jnp.where(rates > 0, rates, 1.0))}
+
+
+def from_theta(params: dg.EnvParams, mode: str, theta: dict) -> dg.EnvParams:
+    if mode == "cv":
+        return params.replace(cv_q=jnp.exp(theta["log_q"][0]))
+    rated = jnp.asarray([m in ("singer", "harmonic") for m in params.imm_models])
+    return params.replace(imm_q=jnp.exp(theta["log_q"]), imm_transition=jax.nn.softmax(theta["logits"], axis=1),
+                          imm_rates=jnp.where(rated, jnp.exp(theta["log_rates"]), 0.0))
+
+
+def dataset(params: dg.EnvParams, key, n: int, gate_mults, patterns) -> list[tuple]:
+    out = []
+    for g in gate_mults:
+        for pat in patterns:
+            p = params.replace(gate_speed_mult=g)
+            out.append(((g, pat), tracks(p, jax.random.fold_in(key, 100 * pat + int(10 * g)), n, pat)))
+    return out
+
+
+def evaluate(params: dg.EnvParams, mode: str, data) -> dict:
+    """Mean error and mode probabilities per (gate mult, pattern)."""
+    res = {}
+    for (g, pat), d in data:
+        p = params.replace(gate_speed_mult=g, obs_mode=mode)
+        cfg = filter_config(p) if mode in ("imm", "cv") else None
+        err, probs = jax.jit(window_errors, static_argnums=())(cfg, p, *d) if cfg is not None else \
+            window_errors(None, p, *d)
+        res[(g, pat)] = (float(jnp.mean(err)), np.asarray(jnp.mean(probs, 0)).round(3).tolist())
+    return res
+
+
+def fit(params: dg.EnvParams, mode: str, data, weights, steps: int, lr: float) -> tuple[dg.EnvParams, list]:
+    theta = to_theta(params, mode)
+
+    def loss(theta):
+        p0 = from_theta(params, mode, theta).replace(obs_mode=mode)
+        total = 0.0
+        for ((g, pat), d), w in zip(data, weights):
+            p = p0.replace(gate_speed_mult=g)
+            total = total + w * jnp.mean(window_errors(filter_config(p), p, *d)[0])
+        return total
+
+    opt = optax.adam(lr)
+    opt_state = opt.init(theta)
+
+    @jax.jit
+    def update(theta, opt_state):
+        value, grad = jax.value_and_grad(loss)(theta)
+        upd, opt_state = opt.update(grad, opt_state)
+        return optax.apply_updates(theta, upd), opt_state, value
+
+    history = []
+    for i in range(steps):
+        theta, opt_state, value = update(theta, opt_state)
+        history.append(float(value))
+        if i % 25 == 0 or i == steps - 1:
+            print(f"  {mode} step {i:4d} loss {float(value):.4f}", flush=True)
+    return from_theta(params, mode, theta), history
