@@ -30,11 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from dronegates_jax import env as core
-from dronegates_jax.cli import quiet_stdout
-
-with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
-    from brax.envs.base import Env, State, Wrapper
-    from brax.envs.wrappers.training import VmapWrapper
+from dronegates_jax._brax import Env, State, VmapWrapper, Wrapper
 from dronegates_jax.params import EnvParams
 
 METRICS = ("success", "crashed", "timeout", "gate_passed")

@@ -3,8 +3,6 @@ environment set before JAX is imported, and a progress bar with ETA."""
 
 from __future__ import annotations
 
-import contextlib
-import io
 import os
 import sys
 import time
@@ -63,13 +61,6 @@ def prepare_jax_env(devices: int = 1) -> None:
 def _has_accelerator() -> bool:
     platforms = os.environ.get("JAX_PLATFORMS", "")
     return any(p in platforms for p in ("cuda", "gpu", "tpu", "rocm"))
-
-
-@contextlib.contextmanager
-def quiet_stdout():
-    """Brax prints 'Failed to import warp' on stdout at import; keep it out."""
-    with contextlib.redirect_stdout(io.StringIO()):
-        yield
 
 
 class progress_printer:

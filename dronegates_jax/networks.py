@@ -17,11 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from dronegates_jax import env as core
-from dronegates_jax.cli import quiet_stdout
-
-with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
-    from brax.training.acme import running_statistics
-    from brax.training.agents.ppo import networks as ppo_networks
+from dronegates_jax._brax import ppo_networks, running_statistics
 
 ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
 

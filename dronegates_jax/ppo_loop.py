@@ -32,15 +32,8 @@ import numpy as np
 import optax
 from flax import serialization
 
-from dronegates_jax.cli import quiet_stdout
+from dronegates_jax._brax import acting, envs, gradients, ppo_losses, ppo_networks, running_statistics, specs, types
 from dronegates_jax.program_cache import LazyProgram, ProgramCache
-
-with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
-    from brax import envs
-    from brax.training import acting, gradients, types
-    from brax.training.acme import running_statistics, specs
-    from brax.training.agents.ppo import losses as ppo_losses
-    from brax.training.agents.ppo import networks as ppo_networks
 
 AXIS = "i"  # the pmap axis Brax's trainer uses
 LEARNING_RATE_SCHEDULES = ("constant", "linear")

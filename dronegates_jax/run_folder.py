@@ -23,13 +23,10 @@ import numpy as np
 from flax import serialization
 
 from dronegates_jax import env as core
-from dronegates_jax.cli import quiet_stdout
+from dronegates_jax._brax import running_statistics, specs
 from dronegates_jax.io import read_json
 from dronegates_jax.networks import make_policy_fn, network_factory
 from dronegates_jax.params import EnvParams
-
-with quiet_stdout():  # brax prints "Failed to import warp" on stdout at import
-    from brax.training.acme import running_statistics, specs
 
 CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
 TRAINER_FILE = "trainer_state.msgpack"

@@ -8,7 +8,7 @@ import pytest
 
 import dronegates_jax as dg
 from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
-from dronegates_jax.cli import quiet_stdout
+from dronegates_jax._brax import quiet_stdout
 
 with quiet_stdout():
     from brax.envs.wrappers.training import wrap as brax_wrap

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dronegates_jax.cli import quiet_stdout
+from dronegates_jax._brax import quiet_stdout
 from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
 
 with quiet_stdout():
