@@ -81,7 +81,7 @@ def main(argv=None) -> int:
     devices = jax.local_devices()[:args.devices]
 
     from dronegates_jax.run_folder import RunError, load_run
-    from dronegates_jax.training import enable_compile_cache
+    from dronegates_jax.compilation import enable_compile_cache
 
     enable_compile_cache(args.cache)
 

@@ -51,11 +51,10 @@ def _digest(tree) -> str:
 def programs(config: T.TrainConfig):
     """name -> (jitted or pmapped function, its arguments), as train() builds them."""
     spec = config.resolved()
-    env_params = T._env_params(config, spec)
+    env_params = config.env_params(spec)
     env = DroneGatesEnv(env_params)
-    settings = PPOSettings.from_spec(spec)
-    epochs, per_epoch = T.plan_epochs(config, spec)
-    anneal = epochs * per_epoch * settings.env_steps_per_training_step
+    plan = T.plan_run(config, spec)
+    per_epoch, anneal = plan.steps_per_epoch, plan.anneal
     # one loop makes the inputs, the other the programs measured: JAX would
     # otherwise hand back what the first compiled
     inputs, loop = (T.make_loop(spec, env, config.num_envs, config.devices, per_epoch, anneal) for _ in range(2))

@@ -102,6 +102,12 @@ def env_params_to_json(params: EnvParams) -> dict[str, Any]:
     return out
 
 
+def spec_to_json(spec: dict[str, Any]) -> dict[str, Any]:
+    """A resolved preset (TrainConfig.resolved) as JSON values (tuples as lists),
+    as config.json and the program cache keep it."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in spec.items()}
+
+
 def env_params_from_json(d: dict[str, Any]) -> EnvParams:
     names = {f.name for f in dataclasses.fields(EnvParams)}
     unknown = set(d) - names

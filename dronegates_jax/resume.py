@@ -1,0 +1,66 @@
+"""Where a run stopped, to continue it: ``resume_point(path)`` reads a run
+folder (config.json, policy.msgpack, metrics.csv and, where there is one,
+trainer_state.msgpack) into the TrainConfig it was trained with and a
+``Resume`` that ``train(config, path, resume=...)`` continues from.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from flax import serialization
+
+from dronegates_jax.io import read_float_csv
+from dronegates_jax.run_folder import CONFIG_FILE, METRICS_FILE, TRAINER_FILE, RunError, load_run
+from dronegates_jax.train_config import TrainConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Resume:
+    """Where a run stopped: its config.json (dict), parameters ((normaliser,
+    policy, value)), env steps done, metrics rows and, where the run has one,
+    its trainer_state.msgpack (bytes) and epoch length (training steps per epoch)."""
+
+    config: dict[str, Any]
+    params: Any
+    env_steps: int
+    rows: list[dict[str, float]]
+    trainer_state: bytes | None = None
+    steps_per_epoch: int | None = None
+
+
+def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
+    """The TrainConfig and checkpoint to continue the run in ``path`` (raises RunError).
+    The env-step count is the trainer state's own where there is one (the
+    checkpoint the continuation starts from), else the summary's or the last
+    metrics row's."""
+    run = load_run(path)
+    try:
+        config = TrainConfig(**run.config["train"])
+    except (KeyError, TypeError) as err:
+        raise RunError(f"{Path(path) / CONFIG_FILE} has no usable training settings ({err}); it cannot be resumed")
+    metrics = Path(path) / METRICS_FILE
+    rows = read_float_csv(metrics) if metrics.is_file() else []
+    trainer_file = Path(path) / TRAINER_FILE
+    trainer_state = trainer_file.read_bytes() if trainer_file.is_file() else None
+    if trainer_state is not None:
+        steps = _trainer_env_steps(trainer_state, trainer_file)
+    else:
+        steps = int((run.summary or {}).get("env_steps") or (rows[-1]["env_steps"] if rows else 0))
+    if steps <= 0:
+        raise RunError(f"{path} has no completed epoch to resume from; start a new run")
+    rows = [r for r in rows if r["env_steps"] <= steps]
+    per_epoch = run.config.get("training_steps_per_epoch")
+    return config, Resume(config=run.config, params=run.params, env_steps=steps, rows=rows,
+                          trainer_state=trainer_state, steps_per_epoch=int(per_epoch) if per_epoch else None)
+
+
+def _trainer_env_steps(data: bytes, where: Path) -> int:
+    try:
+        count = serialization.msgpack_restore(data)["training"]["env_steps"]
+        return (int(count["hi"]) << 32) | int(count["lo"])
+    except Exception as err:  # msgpack raises several types for bad bytes
+        raise RunError(f"{where} is not a readable trainer state ({type(err).__name__}); "
+                       "delete it to resume from policy.msgpack alone") from None
