@@ -20,6 +20,21 @@ from dronegates_jax import env as core
 from dronegates_jax._brax import ppo_networks, running_statistics
 
 ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
+DISTRIBUTIONS = ("normal", "tanh_normal")  # Brax's: an unsquashed Gaussian (SB3's), a tanh-squashed one
+INITS = ("lecun", "sb3")  # Brax's default (lecun uniform), or SB3's orthogonal initialisation
+
+
+def check_network_spec(spec: dict[str, Any]) -> None:
+    """Raises ValueError (one line) when the preset's network settings cannot build a network."""
+    hidden = spec["hidden"]
+    if not (isinstance(hidden, (list, tuple)) and hidden and all(isinstance(h, int) and h >= 1 for h in hidden)):
+        raise ValueError(f"hidden must be one or more layer widths (whole numbers >= 1, e.g. 64,64), got {hidden}")
+    for name, choices in (("activation", tuple(ACTIVATIONS)), ("distribution", DISTRIBUTIONS), ("init", INITS)):
+        if spec[name] not in choices:
+            raise ValueError(f"{name} {spec[name]!r} is unknown; use one of {', '.join(choices)}")
+    for name in ("forward_bias", "aim_gain"):
+        if not math.isfinite(float(spec.get(name, 0.0))):
+            raise ValueError(f"{name} must be finite, got {spec[name]}")
 
 
 def network_factory(spec: dict[str, Any]) -> Callable:

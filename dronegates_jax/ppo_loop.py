@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 from typing import Any, Callable
 
 import flax
@@ -87,9 +88,24 @@ class PPOSettings:
     learning_rate_schedule: str = "constant"
 
     def __post_init__(self):
+        """One-line ValueErrors for settings Brax's loop cannot run with."""
         if self.learning_rate_schedule not in LEARNING_RATE_SCHEDULES:
             raise ValueError(f"learning_rate_schedule {self.learning_rate_schedule!r} is unknown; use one of "
                              f"{', '.join(LEARNING_RATE_SCHEDULES)}")
+        positive, fraction = (lambda v: v > 0, "> 0"), (lambda v: 0 <= v <= 1, "in [0, 1]")
+        for name, (ok, allowed) in {"learning_rate": positive, "clipping_epsilon": positive,
+                                    "vf_loss_coefficient": positive, "reward_scaling": positive,
+                                    "max_grad_norm": positive, "gae_lambda": fraction,
+                                    "discounting": (lambda v: 0 < v <= 1, "in (0, 1]"),
+                                    "entropy_cost": (lambda v: v >= 0, ">= 0")}.items():
+            value = getattr(self, name)
+            if not (value is None and name == "max_grad_norm") and not (  # None: no clipping
+                    isinstance(value, numbers.Real) and ok(value)):
+                raise ValueError(f"{name} must be {allowed}, got {value}")
+        for name in ("unroll_length", "batch_size", "num_minibatches", "num_updates_per_batch"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"{name} must be a whole number >= 1, got {value}")
 
     @classmethod
     def from_spec(cls, spec: dict[str, Any]) -> "PPOSettings":
