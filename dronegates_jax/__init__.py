@@ -24,7 +24,8 @@ _ATTRS = {
 _SUBMODULES = ("imm", "env", "gates", "geometry", "params", "trajectory", "evaluation", "training", "ppo_loop",
                "networks", "run_folder", "brax_env",
                "gym_env", "plots", "figures", "scripted", "io", "cli", "scenarios", "presets", "train_config",
-               "compilation", "evaluator", "resume", "run_plan", "checkpoints", "epochs", "program_cache")
+               "compilation", "evaluator", "resume", "run_plan", "checkpoints", "epochs", "program_cache", "course",
+               "overrides")
 
 __all__ = sorted(_ATTRS) + ["ACTION_SIZE", "imm"]
 

@@ -13,6 +13,7 @@ from typing import Any
 from flax import serialization
 
 from dronegates_jax.io import read_float_csv
+from dronegates_jax.params import EnvParams
 from dronegates_jax.run_folder import CONFIG_FILE, METRICS_FILE, TRAINER_FILE, RunError, load_run
 from dronegates_jax.train_config import TrainConfig
 
@@ -21,7 +22,9 @@ from dronegates_jax.train_config import TrainConfig
 class Resume:
     """Where a run stopped: its config.json (dict), parameters ((normaliser,
     policy, value)), env steps done, metrics rows and, where the run has one,
-    its trainer_state.msgpack (bytes) and epoch length (training steps per epoch)."""
+    its trainer_state.msgpack (bytes) and epoch length (training steps per
+    epoch); ``env_params``: the course config.json records, which the
+    continuation trains on (a scenario may have been retuned since)."""
 
     config: dict[str, Any]
     params: Any
@@ -29,6 +32,7 @@ class Resume:
     rows: list[dict[str, float]]
     trainer_state: bytes | None = None
     steps_per_epoch: int | None = None
+    env_params: EnvParams | None = None
 
 
 def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
@@ -54,7 +58,8 @@ def resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
     rows = [r for r in rows if r["env_steps"] <= steps]
     per_epoch = run.config.get("training_steps_per_epoch")
     return config, Resume(config=run.config, params=run.params, env_steps=steps, rows=rows,
-                          trainer_state=trainer_state, steps_per_epoch=int(per_epoch) if per_epoch else None)
+                          trainer_state=trainer_state, steps_per_epoch=int(per_epoch) if per_epoch else None,
+                          env_params=run.env_params)
 
 
 def _trainer_env_steps(data: bytes, where: Path) -> int:

@@ -9,9 +9,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from dronegates_jax.course import build_course
+from dronegates_jax.networks import check_network_spec
 from dronegates_jax.params import OBS_MODES, EnvParams
 from dronegates_jax.ppo_loop import PPOSettings
 from dronegates_jax.presets import PRESETS
+from dronegates_jax.scenarios import SCENARIOS
 
 
 class ConfigError(ValueError):
@@ -23,9 +26,10 @@ class TrainConfig:
     """What a run is asked for: ``timesteps`` env steps over ``num_envs``
     parallel envs on ``devices`` local devices, the preset by name (PRESETS)
     with ``overrides`` of its settings (``overrides["env"]``: EnvParams fields,
-    merged into the preset's), the observation mode, and how many epochs
-    (checkpoints), final evaluation episodes and snapshots. Stored in
-    config.json as ``train``."""
+    merged into the preset's), the course (``scenario``, a name in
+    dg.SCENARIOS; the order the course is built in: course.py), the
+    observation mode, and how many epochs (checkpoints), final evaluation
+    episodes and snapshots. Stored in config.json as ``train``."""
 
     num_envs: int = 1024
     timesteps: int = 300_000
@@ -38,12 +42,15 @@ class TrainConfig:
     snapshots: int = 4
     overrides: dict = dataclasses.field(default_factory=dict)  # preset fields to replace (env: merged)
     tensorboard: bool = False  # also write TensorBoard scalars to <run>/tensorboard/
+    scenario: str = "paper"  # the course before the preset's and the overrides' env fields
 
     def resolved(self) -> dict[str, Any]:
         """The preset's settings with the batch geometry worked out for num_envs,
         checked against what Brax can split."""
         if self.preset not in PRESETS:
             raise ConfigError(f"--preset {self.preset!r} is unknown; use one of {', '.join(PRESETS)}")
+        if self.scenario not in SCENARIOS:
+            raise ConfigError(f"--scenario {self.scenario!r} is unknown; use one of {', '.join(SCENARIOS)}")
         if self.obs_mode not in OBS_MODES:
             raise ConfigError(f"--obs-mode {self.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
         if self.num_envs < 1:
@@ -62,11 +69,15 @@ class TrainConfig:
             raise ConfigError(f"unknown preset settings {sorted(unknown)}; known: {sorted(p)}")
         for k, v in self.overrides.items():
             p[k] = {**p.get("env", {}), **v} if k == "env" else v
-        if self.overrides.get("env"):
-            try:
-                EnvParams(**p["env"]).validate()
-            except (TypeError, ValueError) as err:
-                raise ConfigError(str(err)) from None
+        if "obs_mode" in p.get("env", {}):
+            raise ConfigError("obs_mode is set by --obs-mode (TrainConfig.obs_mode), not as an env override")
+        try:
+            self.env_params(p)
+        except (TypeError, ValueError) as err:
+            raise ConfigError(str(err)) from None
+        for k in ("rollout_transitions", "minibatch_transitions", "unroll_length", "num_minibatches"):
+            if k in p and (isinstance(p[k], bool) or not isinstance(p[k], int) or p[k] < 1):
+                raise ConfigError(f"{k} must be a whole number >= 1, got {p[k]}")
         n = self.num_envs
         if "rollout_transitions" in p:  # paper: n_steps-based geometry
             unroll = max(1, p.pop("rollout_transitions") // n)
@@ -93,14 +104,16 @@ class TrainConfig:
                               f"which do not split into {p['num_minibatches']} minibatches; use a multiple of "
                               f"{p['num_minibatches'] * self.devices}")
         try:
-            PPOSettings.from_spec(p)  # the PPO settings check themselves (the learning-rate schedule)
-        except ValueError as err:
+            PPOSettings.from_spec(p)  # the PPO settings check themselves
+            check_network_spec(p)
+        except (TypeError, ValueError) as err:
             raise ConfigError(str(err)) from None
         return p
 
     def env_params(self, spec: dict[str, Any] | None = None) -> EnvParams:
-        """The course the run trains on, validated: EnvParams with the resolved
-        preset's env fields (``spec``, default ``self.resolved()``) and ``obs_mode``."""
+        """The course the run trains on, validated (ValueError): the scenario,
+        then the resolved preset's env fields (``spec``, default
+        ``self.resolved()``: the preset's, then the overrides'), then ``obs_mode``."""
         spec = self.resolved() if spec is None else spec
-        return EnvParams(obs_mode=self.obs_mode, **spec.get("env", {})).validate()
+        return build_course(self.scenario, spec.get("env", {}), obs_mode=self.obs_mode)
 

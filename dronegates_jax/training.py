@@ -86,7 +86,7 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     setup = compile_setup(compile_cache)
-    env_params = config.env_params(spec)
+    env_params = resume.env_params if resume and resume.env_params is not None else config.env_params(spec)
     plan = plan_run(config, spec, resume)
     loop = make_loop(spec, DroneGatesEnv(env_params), config.num_envs, config.devices, plan.steps_per_epoch,
                      plan.anneal, programs=setup.programs, compiler_options=setup.options,

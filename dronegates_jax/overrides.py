@@ -1,0 +1,153 @@
+"""``--set KEY=VALUE``: settings given on a command line, parsed and typed.
+
+KEY is an EnvParams field (the course, see course.py) or, on train.py, a
+setting of the chosen preset (its keys in ``PRESETS[preset]``: learning_rate,
+num_updates_per_batch, hidden, aim_gain, ...). A key both claim is written
+``env.KEY`` or ``preset.KEY``. Values are typed by the field's default:
+
+- EnvParams leaves (float32): one number for a scalar; ``a,b,c`` for a vector
+  (the length EnvParams.validate accepts: gate_x may have any); a matrix's
+  numbers row by row (imm_transition, (2, 2): ``a,b,c,d`` is [[a, b], [c, d]]);
+- static fields and preset settings by their default's type: a str as it is,
+  a bool as true/false (1/0, yes/no, on/off), an int a whole number, a float a
+  finite number, a tuple ``a,b`` of its elements' type (hidden=64,64).
+
+Errors are ``SettingError``s, one line saying what to write instead. The
+result is JSON values (config.json keeps them as they are).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from dronegates_jax.course import field_defaults
+from dronegates_jax.presets import PRESETS
+
+ENV, PRESET = "env", "preset"
+_TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
+
+
+class SettingError(ValueError):
+    """A ``--set`` that cannot be used, with a one-line message."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What ``--set`` gave: EnvParams fields (``env``) and preset settings
+    (``preset``), name -> JSON value, in the order given."""
+
+    env: dict[str, Any] = dataclasses.field(default_factory=dict)
+    preset: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+def preset_settings(preset: str) -> dict[str, Any]:
+    """The keys ``--set`` may give for ``preset`` (its settings but ``env``) with their defaults."""
+    return {k: v for k, v in PRESETS[preset].items() if k != "env"}
+
+
+def parse_sets(items: Sequence[str], preset: str | None = None) -> Settings:
+    """Parses ``--set`` items (``KEY=VALUE`` strings) against EnvParams' fields
+    and, where ``preset`` is given (train.py), that preset's settings."""
+    fields = field_defaults()
+    settings = preset_settings(preset) if preset is not None else {}
+    out = Settings()
+    for item in items:
+        key, eq, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not eq or not key:
+            raise SettingError(f"--set {item!r}: write KEY=VALUE, e.g. --set meas_dropout=0.5")
+        side, name = _claim(key, fields, settings, preset)
+        target = out.env if side == ENV else out.preset
+        if name in target:
+            raise SettingError(f"--set {name} is given twice; give it once")
+        if not text:
+            raise SettingError(f"--set {key}= has no value; write {key}=VALUE")
+        if side == ENV:
+            default, leaf = fields[name]
+            target[name] = _leaf(name, text, default) if leaf else _typed(name, text, default)
+        else:
+            target[name] = _typed(name, text, settings[name])
+    return out
+
+
+def _claim(key: str, fields: dict, settings: dict, preset: str | None) -> tuple[str, str]:
+    """(ENV or PRESET, the bare name) for ``key``, or a SettingError."""
+    side, dot, rest = key.partition(".")
+    if dot and side in (ENV, PRESET):
+        known = fields if side == ENV else settings
+        if rest not in known:
+            raise _unknown(key, rest, known, "an EnvParams field" if side == ENV else
+                           f"a setting of the {preset} preset")
+        return side, rest
+    in_env, in_preset = key in fields, key in settings
+    if in_env and in_preset:
+        raise SettingError(f"--set {key}: both an EnvParams field and a setting of the {preset} preset; "
+                           f"write env.{key}=VALUE or preset.{key}=VALUE")
+    if in_env or in_preset:
+        return (ENV if in_env else PRESET), key
+    others = [name for name, p in PRESETS.items() if name != preset and key in p]
+    if others:
+        where = (f"a setting of the {' and '.join(others)} preset, not of {preset}" if preset else
+                 "a training setting (train.py --set); eval.py's --set takes EnvParams fields")
+        raise SettingError(f"--set {key}: {where}")
+    raise _unknown(key, key, {**fields, **settings}, "an EnvParams field" + (
+        f" or a setting of the {preset} preset" if preset else ""))
+
+
+def _unknown(given: str, name: str, known: dict, what: str) -> SettingError:
+    near = difflib.get_close_matches(name, list(known), n=3)
+    hint = f"did you mean {' or '.join(near)}?" if near else f"the keys: {', '.join(known)}"
+    return SettingError(f"--set {given}: not {what}; {hint}")
+
+
+def _leaf(name: str, text: str, default: Any) -> Any:
+    """A float32 leaf: a float, a list, or a list of rows for the default's shape."""
+    numbers = [_number(name, part) for part in text.split(",")]
+    shape = np.shape(default) if default is not None else (len(numbers),)
+    if len(shape) == 0:
+        if len(numbers) != 1:
+            raise SettingError(f"--set {name} takes one number, got {len(numbers)} ({text})")
+        return numbers[0]
+    if len(shape) == 1:
+        return numbers  # its length: EnvParams.validate says which lengths a field takes
+    size = math.prod(shape)
+    if len(numbers) != size:
+        raise SettingError(f"--set {name} takes {size} numbers, its {shape} matrix row by row "
+                           f"(e.g. {name}={','.join(f'{x:g}' for x in np.ravel(default))}), got {len(numbers)}")
+    return np.reshape(numbers, shape).tolist()
+
+
+def _number(name: str, part: str) -> float:
+    try:
+        value = float(part)
+    except ValueError:
+        raise SettingError(f"--set {name}: {part.strip()!r} is not a number") from None
+    if not math.isfinite(value):
+        raise SettingError(f"--set {name}: {part.strip()!r} is not a finite number")
+    return value
+
+
+def _typed(name: str, text: str, default: Any) -> Any:
+    """``text`` as a value of ``default``'s type (bool, int, float, str, or a tuple of them)."""
+    if isinstance(default, bool):
+        if text.lower() in _TRUE + _FALSE:
+            return text.lower() in _TRUE
+        raise SettingError(f"--set {name} takes true or false, got {text!r}")
+    if isinstance(default, int):
+        value = _number(name, text)
+        if value != int(value):
+            raise SettingError(f"--set {name} takes a whole number, got {text!r}")
+        return int(value)
+    if isinstance(default, float):
+        return _number(name, text)
+    if isinstance(default, str):
+        return text
+    if isinstance(default, (tuple, list)):
+        element = default[0] if len(default) else ""
+        return [_typed(name, part.strip(), element) for part in text.split(",")]
+    raise SettingError(f"--set {name}: a {type(default).__name__} setting cannot be given on the command line")
