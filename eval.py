@@ -5,6 +5,8 @@
     python eval.py --run runs/a runs/b      # several seeds: mean +- std across runs
     python eval.py --sweep speed            # Figure 9: sweep_speed.csv / .json / .png
     python eval.py --figures                # Figures 4-8 and an animation into <run>/figures/
+    python eval.py --set meas_dropout=0.5   # the run's course with half the measurements missing
+    python eval.py --scenario intercept     # another named course (with the run's reward fields, obs mode)
 
 Spreads: over 8 equal batches of the episodes for one run, across runs for several.
 """
@@ -16,14 +18,16 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, skip_final_collection, writable_dir
+from dronegates_jax.cli import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
+                                writable_dir)
 
 SWEEPS = ("speed",)
 DEFAULT_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
 
 
 def parse(argv):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 add_help=False)
     ap.add_argument("--run", nargs="+", default=None, help="run folder(s) (default: the newest under runs/)")
     ap.add_argument("--runs-dir", default="runs", help="where to look for the newest run (default runs/)")
     ap.add_argument("--out", default=None, help="output folder (default: the (first) run folder)")
@@ -37,6 +41,7 @@ def parse(argv):
                     "(default $DRONEGATES_JAX_CACHE or ~/.cache/dronegates_jax/xla)")
     ap.add_argument("--devices", type=int, default=1,
                     help="local devices to shard the sweep over (CPU: exposes that many host devices)")
+    add_course_flags(ap, trains=False)
     return ap.parse_args(argv)
 
 
@@ -70,6 +75,8 @@ def main(argv=None) -> int:
         fail(f"--devices must be a positive integer, got {args.devices}")
     drone_mults = check_mults("drone-mults", args.drone_mults)
     gate_mults = check_mults("gate-mults", args.gate_mults)
+    if args.figures and (args.set or args.scenario):
+        fail("--figures draws the run's own course at nominal speeds; drop --set and --scenario")
     run_dirs = [Path(r) for r in args.run] if args.run else [newest_run(Path(args.runs_dir))]
     out = writable_dir(Path(args.out) if args.out else run_dirs[0])
     prepare_jax_env(devices=args.devices)
@@ -91,6 +98,8 @@ def main(argv=None) -> int:
             runs.append(load_run(d))
         except RunError as err:
             fail(str(err))
+    change = course_change(args)
+    courses = [course(run, args.scenario, change) for run in runs]
     from dronegates_jax import evaluation, plots
     from dronegates_jax.io import write_json
 
@@ -102,11 +111,11 @@ def main(argv=None) -> int:
         for i, run in enumerate(runs):
             def tick(done, total, i=i):
                 bar(_Tick(i * total + done, len(runs) * total, {}))
-            per_run.append(evaluation.sweep_speed(run.policy, nominal(run), key, drone_mults, gate_mults,
+            per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
                                                   args.episodes, progress=tick, devices=devices))
         bar.close()
         rows = combine_sweeps(per_run)
-        csv_path, json_path = write_sweep(out, rows, runs, args)
+        csv_path, json_path = write_sweep(out, rows, runs, args, {"scenario": args.scenario, "set": change})
         png = plots.sweep_heatmap(rows, drone_mults, gate_mults, out / "sweep_speed.png")
         best = max(rows, key=lambda r: r["success_rate"])
         nominal_row = next((r for r in rows if r["drone_speed_mult"] == 1.0 and r["gate_speed_mult"] == 1.0), None)
@@ -122,18 +131,20 @@ def main(argv=None) -> int:
         paths = figures.write_all(runs[0], out / "figures", key)
         print(f"wrote {len(paths)} figures to {out / 'figures'}/")
     else:
-        results = [evaluation.evaluate(run.policy, nominal(run), key, args.episodes) for run in runs]
+        results = [evaluation.evaluate(run.policy, params, key, args.episodes) for run, params in zip(runs, courses)]
         result = results[0] if len(runs) == 1 else evaluation.across_runs(results)
         payload = {"runs": [str(r.path) for r in runs], "episodes_per_run": args.episodes,
                    "spread": "over 8 episode batches" if len(runs) == 1 else "across runs",
-                   "speeds": {"drone_speed_mult": 1.0, "gate_speed_mult": 1.0}, **result}
+                   "course": {"scenario": args.scenario, "set": change},
+                   "speeds": {k: float(getattr(courses[0], k)) for k in ("drone_speed_mult", "gate_speed_mult")},
+                   **result}
         if len(runs) > 1:
             payload["per_run"] = results
         path = write_json(out / "eval.json", payload)
         print(f"success {100 * result['success_rate']:.1f} +- {100 * result['success_rate_std']:.1f} %, "
               f"reward/action {result['reward_per_action']:.2f} +- {result['reward_per_action_std']:.2f}, "
               f"mean length {result['mean_episode_length']:.1f} steps over {result['episodes']} episodes "
-              f"({time.perf_counter() - t0:.1f} s)")
+              f"on {describe(args.scenario, change)} ({time.perf_counter() - t0:.1f} s)")
         print(f"wrote {path}")
     return 0
 
@@ -144,7 +155,52 @@ class _Tick:
 
 
 def nominal(run):
-    return run.env_params.replace(drone_speed_mult=1.0, gate_speed_mult=1.0)
+    """The run's own course at its scenario's speeds (the paper's: 1 and 1), whatever speeds it trained at."""
+    from dronegates_jax.scenarios import SCENARIOS
+
+    base = SCENARIOS.get(run.config.get("train", {}).get("scenario", "paper"), SCENARIOS["paper"])
+    return run.env_params.replace(drone_speed_mult=base.drone_speed_mult, gate_speed_mult=base.gate_speed_mult)
+
+
+def course_change(args) -> dict:
+    """--set's EnvParams fields (fails with one line on a bad one, or on one the sweep sets per cell)."""
+    from dronegates_jax.course import scenario
+    from dronegates_jax.overrides import SettingError, parse_sets
+
+    try:
+        change = parse_sets(args.set).env
+        if args.scenario is not None:
+            scenario(args.scenario)
+    except (SettingError, ValueError) as err:
+        fail(str(err))
+    swept = [k for k in ("drone_speed_mult", "gate_speed_mult") if k in change]
+    if args.sweep == "speed" and swept:
+        fail(f"--sweep speed sets {' and '.join(swept)} in every cell; use --drone-mults / --gate-mults instead")
+    return change
+
+
+def describe(name: str | None, change: dict) -> str:
+    """The course in words: "scenario intercept, meas_dropout=0.5", "the run's own course"."""
+    from dronegates_jax.cli import format_setting
+
+    what = [f"scenario {name}" if name else "the run's own course"]
+    return ", ".join(what + [f"{k}={format_setting(v)}" for k, v in change.items()])
+
+
+def course(run, name: str | None, change: dict):
+    """The course to evaluate ``run`` on: without a scenario the run's own at
+    its scenario's speeds, else the scenario with the run's preset env fields and obs
+    mode; then ``change`` (--set). Fails with one line when it does not validate."""
+    from dronegates_jax.course import build_course, with_changes
+    from dronegates_jax.presets import PRESETS
+
+    try:
+        if name is None:
+            return with_changes(nominal(run), change).validate()
+        preset_env = PRESETS.get(run.config.get("train", {}).get("preset"), {}).get("env", {})
+        return build_course(name, preset_env, {"obs_mode": run.env_params.obs_mode}, change)
+    except ValueError as err:
+        fail(str(err))
 
 
 def combine_sweeps(per_run):
@@ -160,7 +216,7 @@ def combine_sweeps(per_run):
     return rows
 
 
-def write_sweep(out: Path, rows, runs, args):
+def write_sweep(out: Path, rows, runs, args, course_record):
     from dronegates_jax.io import atomic_write_text, write_json
 
     for r in rows:
@@ -171,7 +227,7 @@ def write_sweep(out: Path, rows, runs, args):
                                 for r in rows]
     csv_path = atomic_write_text(out / "sweep_speed.csv", "\n".join(lines) + "\n")
     json_path = write_json(out / "sweep_speed.json", {
-        "runs": [str(r.path) for r in runs], "episodes_per_cell": args.episodes,
+        "runs": [str(r.path) for r in runs], "episodes_per_cell": args.episodes, "course": course_record,
         "spread": "over 8 episode batches" if len(runs) == 1 else "across runs", "cells": rows})
     return csv_path, json_path
 

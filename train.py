@@ -3,6 +3,7 @@
 
     python train.py --num-envs 1024            # 300k steps, IMM observation, preset fast
     python train.py --preset paper --obs-mode none --out runs/paper-none
+    python train.py --scenario intercept --set meas_dropout=0.5 --set learning_rate=6e-4
 
 Writes runs/<name>/ (config.json, policy.msgpack, snapshots/, metrics.csv,
 summary.json, training_curve.png) and prints progress and a summary.
@@ -16,14 +17,16 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import fail, prepare_jax_env, progress_printer, skip_final_collection, writable_dir
+from dronegates_jax.cli import (add_course_flags, fail, format_setting, prepare_jax_env, progress_printer,
+                                skip_final_collection, writable_dir)
+from dronegates_jax.presets import PRESETS
 
-PRESETS = ("fast", "paper")
 OBS_MODES = ("imm", "cv", "none", "oracle")
 
 
 def parse(argv):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                 add_help=False)
     ap.add_argument("--num-envs", type=int, default=1024, help="parallel environments (default 1024)")
     ap.add_argument("--timesteps", type=int, default=None, help="environment steps (default 300000)")
     ap.add_argument("--seed", type=int, default=0)
@@ -31,8 +34,11 @@ def parse(argv):
     ap.add_argument("--preset", default="fast", help="fast (default) or paper (Table 2 mapped onto Brax)")
     ap.add_argument("--out", default=None, help="run folder (default runs/<timestamp>)")
     ap.add_argument("--devices", type=int, default=1, help="local devices to train on (default 1)")
-    ap.add_argument("--drone-speed-mult", type=float, default=1.0, help="train at this drone speed (x v_max)")
-    ap.add_argument("--gate-speed-mult", type=float, default=1.0, help="train at this gate speed (x 0.03 m/s)")
+    ap.add_argument("--drone-speed-mult", type=float, default=None,
+                    help="train at this drone speed (x v_max); short for --set drone_speed_mult=X")
+    ap.add_argument("--gate-speed-mult", type=float, default=None,
+                    help="train at this gate speed (x 0.03 m/s); short for --set gate_speed_mult=X")
+    add_course_flags(ap, trains=True)
     ap.add_argument("--episodes", type=int, default=1024, help="fresh episodes for the final evaluation")
     ap.add_argument("--epochs", type=int, default=10, help="checkpoints / progress updates (default 10)")
     ap.add_argument("--resume", default=None, metavar="DIR",
@@ -54,13 +60,18 @@ def main(argv=None) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             fail(f"--{name.replace('_', '-')} must be a positive integer, got {value}")
-    for name in ("drone_speed_mult", "gate_speed_mult"):
-        if not getattr(args, name) > 0:
+    for name in SPEED_FLAGS:
+        if getattr(args, name) is not None and not getattr(args, name) > 0:
             fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.resume:
         out = Path(args.resume)
         if args.out and Path(args.out) != out:
             fail("--resume continues the run in its own folder; drop --out")
+        given = [flag for flag, value in (("--set", args.set), ("--scenario", args.scenario),
+                                          *((f"--{n.replace('_', '-')}", getattr(args, n)) for n in SPEED_FLAGS))
+                 if value]
+        if given:
+            fail(f"--resume keeps the run's own course and settings; drop {', '.join(given)}")
         if not (out / "config.json").is_file():
             fail(f"--resume {out}: not a run folder (no config.json)")
     else:
@@ -77,6 +88,7 @@ def main(argv=None) -> int:
         except (ValueError, KeyError, TypeError):
             pass  # resume_point reports an unusable config below
     prepare_jax_env(devices=devices)
+    changes = None if args.resume else overrides(args)  # before the trainer's imports: a bad --set fails fast
 
     import dataclasses
 
@@ -97,18 +109,18 @@ def main(argv=None) -> int:
         config = dataclasses.replace(config, timesteps=more, tensorboard=args.tensorboard or config.tensorboard)
         print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
     else:
-        speeds = {k: v for k, v in (("drone_speed_mult", args.drone_speed_mult),
-                                    ("gate_speed_mult", args.gate_speed_mult)) if v != 1.0}
         config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or 300_000, seed=args.seed,
                              obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
                              num_epochs=args.epochs, eval_episodes=args.episodes, tensorboard=args.tensorboard,
-                             overrides={"env": speeds} if speeds else {})
+                             scenario=args.scenario or "paper", overrides=changes)
     try:
         config.resolved()
     except ConfigError as err:
         fail(str(err))
+    changed = {**config.overrides.get("env", {}), **{k: v for k, v in config.overrides.items() if k != "env"}}
     print(f"training {config.timesteps:,} steps, {config.num_envs} envs, preset {config.preset}, "
-          f"obs {config.obs_mode}, seed {config.seed} -> {out}", flush=True)
+          f"scenario {config.scenario}, obs {config.obs_mode}, seed {config.seed}"
+          + "".join(f", {k}={format_setting(v)}" for k, v in changed.items()) + f" -> {out}", flush=True)
     bar = progress_printer("train")
     try:
         summary = train(config, out, progress=bar, compile_cache=args.cache, resume=resume).summary
@@ -129,6 +141,26 @@ def main(argv=None) -> int:
           f"(compile {summary['compile_seconds']:.1f} s), total {summary['wall_seconds']:.1f} s")
     print(f"wrote {out}/")
     return 0
+
+
+SPEED_FLAGS = ("drone_speed_mult", "gate_speed_mult")  # shorthand for --set of the same name
+
+
+def overrides(args) -> dict:
+    """TrainConfig.overrides from --set and the speed flags (fails with one line on a bad --set)."""
+    from dronegates_jax.overrides import SettingError, parse_sets
+
+    try:
+        sets = parse_sets(args.set, preset=args.preset)
+    except SettingError as err:
+        fail(str(err))
+    env = dict(sets.env)
+    for name in SPEED_FLAGS:
+        if getattr(args, name) is not None:
+            if name in env:
+                fail(f"--{name.replace('_', '-')} and --set {name} both set {name}; give it once")
+            env[name] = getattr(args, name)
+    return {**sets.preset, **({"env": env} if env else {})}
 
 
 if __name__ == "__main__":

@@ -240,9 +240,131 @@ def metric_columns(folder):
     return [[r.split(",")[i] for i in keep] for r in rows]
 
 
-def run_cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], capture_output=True, text=True,
+def run_cli(*args, cwd=ROOT, script="train.py"):
+    return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
                           cwd=cwd, timeout=120)
+
+
+def load_cli(name):
+    """train.py or eval.py as a module, to run its main() in this process."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"{name}_cli", ROOT / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def one_error_line(capsys, call):
+    """``call()`` must exit 2 with one line ``error: ...`` on stderr; returns that line."""
+    with pytest.raises(SystemExit) as exit_:
+        call()
+    lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
+    assert exit_.value.code == 2 and len(lines) == 1 and lines[0].startswith("error: "), lines
+    return lines[0]
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--set", "gate_radius=wide"], "--set gate_radius: 'wide' is not a number"),
+    (["--set", "drone_speed_mult=1,2"], "--set drone_speed_mult takes one number, got 2"),
+    (["--set", "imm_transition=0.9,0.1"], "--set imm_transition takes 4 numbers"),
+    (["--set", "pattern_probs=0,0,1"], "pattern_probs must have shape (5,), got (3,)"),
+    (["--set", "meas_dropout=1.5"], "meas_dropout=1.5 must be in [0, 1)"),
+    (["--set", "learning_rate=-1"], "learning_rate must be > 0"),
+    (["--set", "num_updates_per_batch=2.5"], "takes a whole number"),
+    (["--set", "obs_mode=cv"], "obs_mode is set by --obs-mode"),
+    (["--preset", "paper", "--set", "unroll_length=4"], "a setting of the fast preset, not of paper"),
+    (["--gate-speed-mult", "2", "--set", "gate_speed_mult=3"], "give it once"),
+    (["--resume", "runs/none", "--set", "dt=2"], "--resume keeps the run's own course and settings; drop --set"),
+])
+def test_train_cli_bad_sets_exit_2_with_one_line(args, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")  # prepare_jax_env sets it; restored afterwards
+    out = [] if "--resume" in args else ["--out", str(tmp_path / "r")]
+    line = one_error_line(capsys, lambda: load_cli("train").main([*args, *out]))
+    assert needle in line, line
+
+
+def test_train_cli_refuses_a_key_the_preset_and_envparams_both_claim(tmp_path, capsys, monkeypatch):
+    """No such key exists today (tests/test_overrides.py checks); a preset given one shows the check."""
+    from dronegates_jax.presets import FAST, PRESETS
+
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    monkeypatch.setitem(PRESETS, "fast", {**FAST, "max_steps": 100})
+    line = one_error_line(capsys, lambda: load_cli("train").main(["--set", "max_steps=150", "--out",
+                                                                  str(tmp_path / "r")]))
+    assert "both an EnvParams field and a setting of the fast preset; write env.max_steps=VALUE" in line
+
+
+def test_train_cli_set_and_scenario_reach_the_run(tmp_path, monkeypatch):
+    """A small run with --scenario, an env --set, preset --sets and a speed flag:
+    config.json records them, the env it trained on has them (in the
+    documented order: scenario, the preset's env fields, --set), and its
+    network is the width --set asked for."""
+    from dronegates_jax.course import build_course
+    from dronegates_jax.presets import FAST
+    from dronegates_jax.training import resume_point
+
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    out = tmp_path / "run"
+    code = load_cli("train").main(["--scenario", "intercept", "--set", "meas_dropout=0.5", "--set", "hidden=16,16",
+                                   "--set", "learning_rate=6e-4", "--gate-speed-mult", "5", "--num-envs", "32",
+                                   "--timesteps", "160", "--epochs", "1", "--episodes", "32", "--cache", "off",
+                                   "--out", str(out)])
+    assert code == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["train"]["scenario"] == "intercept"
+    assert config["train"]["overrides"] == {"hidden": [16, 16], "learning_rate": 6e-4,
+                                            "env": {"meas_dropout": 0.5, "gate_speed_mult": 5.0}}
+    assert config["spec"]["learning_rate"] == 6e-4 and config["spec"]["hidden"] == [16, 16]
+    run = load_run(out)
+    expect = build_course("intercept", FAST["env"], {"meas_dropout": 0.5, "gate_speed_mult": 5.0})
+    assert dg.course.differences(run.env_params, expect) == {}
+    assert float(run.env_params.gate_speed_mult) == 5.0 and float(run.env_params.penalty_timeout) == -100.0
+    assert np.shape(run.params[1]["params"]["hidden_0"]["kernel"]) == (dg.OBS_SIZE, 16)
+    # a resume trains on the course config.json records, even if the scenario changes meanwhile
+    monkeypatch.setitem(dg.SCENARIOS, "intercept", dg.EnvParams(gate_speed_mult=2.0))
+    again, point = resume_point(out)
+    assert again.scenario == "intercept" and dg.course.differences(point.env_params, expect) == {}
+
+
+def test_eval_cli_set_and_scenario_change_the_recorded_course(trained, tmp_path, monkeypatch):
+    out, result = trained
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    cli = load_cli("eval")
+    assert cli.main(["--run", str(out), "--out", str(tmp_path), "--episodes", "64", "--scenario", "intercept",
+                     "--set", "meas_dropout=0.5"]) == 0
+    changed = json.loads((tmp_path / "eval.json").read_text())
+    assert changed["course"] == {"scenario": "intercept", "set": {"meas_dropout": 0.5}}
+    assert changed["speeds"]["gate_speed_mult"] == float(dg.SCENARIOS["intercept"].gate_speed_mult)
+    # eval.py without them: the run's own course at nominal speeds (the same key and episodes)
+    plain = dg.evaluate(load_run(out).policy, result.env_params, jax.random.PRNGKey(0), 64)
+    assert (plain["success_rate"], plain["mean_episode_length"]) != (changed["success_rate"],
+                                                                     changed["mean_episode_length"])
+    assert cli.main(["--run", str(out), "--out", str(tmp_path), "--episodes", "16", "--sweep", "speed",
+                     "--drone-mults", "1", "--gate-mults", "2", "--set", "pattern_probs=0,0,0,0,1"]) == 0
+    sweep = json.loads((tmp_path / "sweep_speed.json").read_text())
+    assert sweep["course"] == {"scenario": None, "set": {"pattern_probs": [0.0, 0.0, 0.0, 0.0, 1.0]}}
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--set", "learning_rate=1e-3"], "a training setting (train.py --set)"),
+    (["--set", "meas_dropout=2"], "meas_dropout=2.0 must be in [0, 1)"),
+    (["--sweep", "speed", "--set", "gate_speed_mult=2"], "--sweep speed sets gate_speed_mult in every cell"),
+    (["--figures", "--scenario", "intercept"], "--figures draws the run's own course"),
+])
+def test_eval_cli_bad_sets_exit_2_with_one_line(args, needle, trained, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    line = one_error_line(capsys, lambda: load_cli("eval").main(["--run", str(trained[0]), "--out", str(tmp_path),
+                                                                 *args]))
+    assert needle in line, line
+
+
+def test_eval_cli_unknown_scenario_from_outside(trained, tmp_path):
+    res = run_cli("--run", str(trained[0]), "--out", str(tmp_path), "--scenario", "moon", script="eval.py")
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+    assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0].startswith("error: --scenario 'moon' is unknown; use one of ")
+    assert all(name in lines[0] for name in dg.SCENARIOS)
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -252,6 +374,9 @@ def run_cli(*args, cwd=ROOT):
     (["--obs-mode", "kalman"], "--obs-mode 'kalman' is unknown"),
     (["--preset", "turbo"], "--preset 'turbo' is unknown"),
     (["--devices", "64"], "--devices 64"),
+    (["--set", "meas_dropout"], "--set 'meas_dropout': write KEY=VALUE"),
+    (["--set", "meas_dropot=0.5"], "did you mean meas_dropout?"),
+    (["--scenario", "moon"], "--scenario 'moon' is unknown; use one of paper"),
 ])
 def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
     res = run_cli(*args, "--out", str(tmp_path / "r"))
