@@ -41,8 +41,14 @@ def parse(argv):
                     "(default $DRONEGATES_JAX_CACHE or ~/.cache/dronegates_jax/xla)")
     ap.add_argument("--devices", type=int, default=1,
                     help="local devices to shard the sweep over (CPU: exposes that many host devices)")
-    add_course_flags(ap, trains=False)
+    add_course_flags(ap, trains=False, help_text=course_help)
     return ap.parse_args(argv)
+
+
+def course_help() -> str:
+    from dronegates_jax.overrides import help_text  # only for --help: it imports JAX
+
+    return help_text(trains=False)
 
 
 def newest_run(runs_dir: Path) -> Path:
@@ -181,7 +187,7 @@ def course_change(args) -> dict:
 
 def describe(name: str | None, change: dict) -> str:
     """The course in words: "scenario intercept, meas_dropout=0.5", "the run's own course"."""
-    from dronegates_jax.cli import format_setting
+    from dronegates_jax.overrides import format_setting
 
     what = [f"scenario {name}" if name else "the run's own course"]
     return ", ".join(what + [f"{k}={format_setting(v)}" for k, v in change.items()])

@@ -17,8 +17,8 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli import (add_course_flags, fail, format_setting, prepare_jax_env, progress_printer,
-                                skip_final_collection, writable_dir)
+from dronegates_jax.cli import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
+                                writable_dir)
 from dronegates_jax.presets import PRESETS
 
 OBS_MODES = ("imm", "cv", "none", "oracle")
@@ -38,7 +38,7 @@ def parse(argv):
                     help="train at this drone speed (x v_max); short for --set drone_speed_mult=X")
     ap.add_argument("--gate-speed-mult", type=float, default=None,
                     help="train at this gate speed (x 0.03 m/s); short for --set gate_speed_mult=X")
-    add_course_flags(ap, trains=True)
+    add_course_flags(ap, trains=True, help_text=course_help)
     ap.add_argument("--episodes", type=int, default=1024, help="fresh episodes for the final evaluation")
     ap.add_argument("--epochs", type=int, default=10, help="checkpoints / progress updates (default 10)")
     ap.add_argument("--resume", default=None, metavar="DIR",
@@ -117,6 +117,8 @@ def main(argv=None) -> int:
         config.resolved()
     except ConfigError as err:
         fail(str(err))
+    from dronegates_jax.overrides import format_setting
+
     changed = {**config.overrides.get("env", {}), **{k: v for k, v in config.overrides.items() if k != "env"}}
     print(f"training {config.timesteps:,} steps, {config.num_envs} envs, preset {config.preset}, "
           f"scenario {config.scenario}, obs {config.obs_mode}, seed {config.seed}"
@@ -144,6 +146,12 @@ def main(argv=None) -> int:
 
 
 SPEED_FLAGS = ("drone_speed_mult", "gate_speed_mult")  # shorthand for --set of the same name
+
+
+def course_help() -> str:
+    from dronegates_jax.overrides import help_text  # only for --help: it imports JAX
+
+    return help_text(trains=True)
 
 
 def overrides(args) -> dict:

@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import textwrap
 import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Callable
 
 
 def fail(message: str, code: int = 2):
@@ -66,71 +66,30 @@ def _has_accelerator() -> bool:
     return any(p in platforms for p in ("cuda", "gpu", "tpu", "rocm"))
 
 
-def add_course_flags(ap: argparse.ArgumentParser, trains: bool) -> None:
-    """--scenario, --set and a --help that lists the scenarios and the --set keys
-    (the preset settings too where ``trains``); ``ap`` is made with add_help=False.
-    Nothing here imports JAX until --help is asked for."""
+def add_course_flags(ap: argparse.ArgumentParser, trains: bool, help_text: Callable[[], str]) -> None:
+    """--scenario, --set and a --help whose text ends with ``help_text()`` (the
+    scenarios and the --set keys: overrides.help_text, called only when --help
+    is asked for, so nothing here imports JAX); ``ap`` is made with add_help=False."""
     if trains:
         scenario = "the course to train on, a name in dg.SCENARIOS (listed below; default paper)"
         keys = ("an EnvParams field or a setting of the preset (env.KEY / preset.KEY where both have it); "
                 "applied after the scenario and the preset's own env fields")
     else:
         scenario = ("evaluate on this course (dg.SCENARIOS, listed below) with the run's preset env fields and "
-                    "obs mode (default: the run's own course at nominal speeds)")
+                    "obs mode (default: the run's own course at its scenario's speeds)")
         keys = "an EnvParams field, applied last (on the scenario, or on the run's own course)"
     ap.add_argument("--scenario", default=None, metavar="NAME", help=scenario)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help=f"repeatable; KEY {keys}; vectors as a,b,c, imm_transition's 2x2 row by row as a,b,c,d")
-    ap.add_argument("-h", "--help", action=_course_help(trains), help="show this help, the scenarios and the "
-                    "--set keys, and exit")
 
-
-def _course_help(trains: bool) -> type[argparse.Action]:
     class Help(argparse.Action):
-        def __init__(self, option_strings, dest, **kwargs):
-            super().__init__(option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, nargs=0,
-                             help=kwargs.get("help"))
-
         def __call__(self, parser, namespace, values, option_string=None):
-            parser.epilog = "\n".join(filter(None, [parser.epilog, course_help_text(trains)]))
+            parser.epilog = "\n".join(filter(None, [parser.epilog, help_text()]))
             parser.print_help()
             parser.exit()
 
-    return Help
-
-
-def course_help_text(trains: bool) -> str:
-    """The scenarios and the --set keys with their defaults, for --help."""
-    from dronegates_jax.course import describe_scenarios, field_defaults, format_value
-
-    def wrapped(items: dict[str, str]) -> str:
-        return textwrap.fill(", ".join(f"{k}={v}" for k, v in items.items()), width=100, initial_indent="  ",
-                             subsequent_indent="  ") if items else ""
-
-    env = {k: format_value(d) for k, (d, _) in field_defaults().items() if d is not None}
-    parts = ["scenarios (--scenario NAME):", describe_scenarios(), "",
-             "--set KEY=VALUE, EnvParams fields (with their defaults):", wrapped(env)]
-    if trains:
-        from dronegates_jax.presets import PRESETS
-
-        for name, preset in PRESETS.items():
-            settings = {k: format_setting(v) for k, v in preset.items() if k != "env"}
-            env_fields = {k: format_setting(v) for k, v in preset.get("env", {}).items()}
-            parts += ["", f"--set KEY=VALUE, settings of the {name} preset (--preset {name}):", wrapped(settings),
-                      f"  and the env fields it sets: {wrapped(env_fields).strip() or 'none'}"]
-        parts += ["", textwrap.fill("the course is built in this order: the scenario, then the preset's env "
-                                    "fields, then --set (and --drone-speed-mult, --gate-speed-mult), then "
-                                    "--obs-mode", width=100)]
-    return "\n".join(parts)
-
-
-def format_setting(value) -> str:
-    """A setting as --set takes it: true, 0.001, 64,64 (a matrix row by row)."""
-    if isinstance(value, bool):
-        return str(value).lower()
-    if isinstance(value, (tuple, list)):
-        return ",".join(format_setting(v) for v in value)
-    return f"{value:g}" if isinstance(value, float) else str(value)
+    ap.add_argument("-h", "--help", action=Help, nargs=0, default=argparse.SUPPRESS, dest=argparse.SUPPRESS,
+                    help="show this help, the scenarios and the --set keys, and exit")
 
 
 class progress_printer:

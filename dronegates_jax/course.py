@@ -67,15 +67,8 @@ def build_course(name: str, *changes: Mapping[str, Any], obs_mode: str | None = 
     return params.validate()
 
 
-def format_value(value: Any) -> str:
-    """A field's value as ``--set`` takes it: ``6``, ``0,0,0,0,1``, ``imm``."""
-    if isinstance(value, str):
-        return value
-    return ",".join(f"{x:g}" for x in np.ravel(np.asarray(value, np.float64)))
-
-
-def differences(params: EnvParams, base: EnvParams | None = None) -> dict[str, str]:
-    """The fields of ``params`` that differ from ``base`` (default EnvParams()), as ``--set`` values."""
+def differences(params: EnvParams, base: EnvParams | None = None) -> dict[str, Any]:
+    """The fields of ``params`` (name -> its value) that differ from ``base`` (default EnvParams())."""
     base = EnvParams() if base is None else base
     out = {}
     for f in dataclasses.fields(EnvParams):
@@ -83,15 +76,5 @@ def differences(params: EnvParams, base: EnvParams | None = None) -> dict[str, s
         same = a == b if isinstance(a, str) or isinstance(b, str) else (
             np.shape(a) == np.shape(b) and np.array_equal(np.asarray(a), np.asarray(b)))
         if not same:
-            out[f.name] = format_value(a)
+            out[f.name] = a
     return out
-
-
-def describe_scenarios() -> str:
-    """One line per scenario: its name and how it differs from the defaults (for --help)."""
-    lines = []
-    for name, params in SCENARIOS.items():
-        diff = differences(params)
-        lines.append(f"  {name}: " + (" ".join(f"{k}={v}" for k, v in diff.items()) if diff else
-                                      "the defaults, EnvParams()"))
-    return "\n".join(lines)

@@ -21,12 +21,15 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import numbers
+import textwrap
 from typing import Any, Sequence
 
 import numpy as np
 
-from dronegates_jax.course import field_defaults
+from dronegates_jax.course import differences, field_defaults
 from dronegates_jax.presets import PRESETS
+from dronegates_jax.scenarios import SCENARIOS
 
 ENV, PRESET = "env", "preset"
 _TRUE, _FALSE = ("true", "1", "yes", "on"), ("false", "0", "no", "off")
@@ -151,3 +154,42 @@ def _typed(name: str, text: str, default: Any) -> Any:
         element = default[0] if len(default) else ""
         return [_typed(name, part.strip(), element) for part in text.split(",")]
     raise SettingError(f"--set {name}: a {type(default).__name__} setting cannot be given on the command line")
+
+
+def format_setting(value: Any) -> str:
+    """A value as --set writes it: ``imm``, ``true``, ``0.001``, ``64,64``, a matrix row by row."""
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (bool, np.bool_)):
+        return str(bool(value)).lower()
+    if isinstance(value, (tuple, list, np.ndarray)):
+        return ",".join(format_setting(v) for v in np.ravel(np.asarray(value, dtype=object)))
+    if isinstance(value, numbers.Integral):
+        return str(int(value))
+    if isinstance(value, numbers.Real):
+        return f"{float(value):g}"
+    return str(value)
+
+
+def help_text(trains: bool) -> str:
+    """The scenarios (what each changes) and the --set keys with their defaults, for --help;
+    the preset settings too where ``trains`` (train.py)."""
+    def wrapped(items: dict[str, Any]) -> str:
+        return textwrap.fill(", ".join(f"{k}={format_setting(v)}" for k, v in items.items()), width=100,
+                             initial_indent="  ", subsequent_indent="  ")
+
+    scenarios = [f"  {name}: " + (" ".join(f"{k}={format_setting(v)}" for k, v in differences(p).items())
+                                  or "the defaults, EnvParams()") for name, p in SCENARIOS.items()]
+    parts = ["scenarios (--scenario NAME):", *scenarios, "",
+             "--set KEY=VALUE, EnvParams fields (with their defaults):",
+             wrapped({k: d for k, (d, _) in field_defaults().items() if d is not None})]
+    if trains:
+        for name in PRESETS:
+            env = PRESETS[name].get("env", {})
+            parts += ["", f"--set KEY=VALUE, settings of the {name} preset (--preset {name}):",
+                      wrapped(preset_settings(name)),
+                      f"  and the env fields it sets: {wrapped(env).strip() if env else 'none'}"]
+        parts += ["", textwrap.fill("the course is built in this order: the scenario, then the preset's env "
+                                    "fields, then --set (and --drone-speed-mult, --gate-speed-mult), then "
+                                    "--obs-mode", width=100)]
+    return "\n".join(parts)

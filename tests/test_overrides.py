@@ -9,8 +9,8 @@ import pytest
 
 import dronegates_jax as dg
 from dronegates_jax import course, overrides
-from dronegates_jax.course import build_course, format_value
-from dronegates_jax.overrides import SettingError, parse_sets
+from dronegates_jax.course import build_course
+from dronegates_jax.overrides import SettingError, format_setting, help_text, parse_sets
 from dronegates_jax.presets import FAST, PRESETS
 from dronegates_jax.train_config import ConfigError, TrainConfig
 
@@ -35,7 +35,7 @@ def test_every_envparams_field_is_a_key():
     default as --set writes it, parses and rebuilds the same course."""
     names = [f.name for f in dataclasses.fields(dg.EnvParams)]
     defaults = dg.EnvParams()
-    items = [f"{n}={format_value(getattr(defaults, n))}" for n in names]
+    items = [f"{n}={format_setting(getattr(defaults, n))}" for n in names]
     s = parse_sets(items)
     assert list(s.env) == names
     again = build_course("paper", s.env)
@@ -91,9 +91,9 @@ def test_a_key_both_claim_needs_a_prefix(monkeypatch):
 def test_the_course_is_scenario_then_preset_env_then_set(monkeypatch):
     intercept = dg.SCENARIOS["intercept"]
     p = TrainConfig(scenario="intercept", overrides={"env": {"meas_dropout": 0.5}}).env_params()
-    assert course.differences(p, intercept) == {**{k: format_value(v) for k, v in FAST["env"].items()
-                                                   if getattr(intercept, k) != np.float32(v)},
-                                                "meas_dropout": "0.5"}
+    changed = {k: format_setting(v) for k, v in course.differences(p, intercept).items()}
+    from_preset = {k: format_setting(v) for k, v in FAST["env"].items() if getattr(intercept, k) != np.float32(v)}
+    assert changed == {**from_preset, "meas_dropout": "0.5"}
     # --set beats the preset's env fields, and the preset's beat the scenario's
     p = TrainConfig(overrides={"env": {"penalty_timeout": -50.0}}).env_params()
     assert float(p.penalty_timeout) == -50.0
@@ -124,11 +124,9 @@ def test_the_presets_own_checks(change, needle):
 
 
 def test_help_lists_the_scenarios_and_keys():
-    from dronegates_jax.cli import course_help_text
-
-    text = course_help_text(trains=True)
+    text = help_text(trains=True)
     for name in dg.SCENARIOS:
         assert f"  {name}: " in text
     assert "meas_dropout=0" in text and "learning_rate=0.001" in text and "hidden=64,64" in text
-    assert "learning_rate" not in course_help_text(trains=False)
+    assert "learning_rate" not in help_text(trains=False)
     assert overrides.preset_settings("paper")["rollout_transitions"] == 2048
