@@ -1,15 +1,16 @@
 """Shared pieces of the command lines: one-line errors (exit 2), the JAX
-environment set before JAX is imported, and a progress bar with ETA."""
+environment set before JAX is imported, the course flags (--scenario, --set)
+with a --help that lists the scenarios and keys, and a progress bar with ETA."""
 
 from __future__ import annotations
 
-import contextlib
-import io
+import argparse
 import os
 import sys
 import time
 import warnings
 from pathlib import Path
+from typing import Callable
 
 
 def fail(message: str, code: int = 2):
@@ -65,11 +66,30 @@ def _has_accelerator() -> bool:
     return any(p in platforms for p in ("cuda", "gpu", "tpu", "rocm"))
 
 
-@contextlib.contextmanager
-def quiet_stdout():
-    """Brax prints 'Failed to import warp' on stdout at import; keep it out."""
-    with contextlib.redirect_stdout(io.StringIO()):
-        yield
+def add_course_flags(ap: argparse.ArgumentParser, trains: bool, help_text: Callable[[], str]) -> None:
+    """--scenario, --set and a --help whose text ends with ``help_text()`` (the
+    scenarios and the --set keys: overrides.help_text, called only when --help
+    is asked for, so nothing here imports JAX); ``ap`` is made with add_help=False."""
+    if trains:
+        scenario = "the course to train on, a name in dg.SCENARIOS (listed below; default paper)"
+        keys = ("an EnvParams field or a setting of the preset (env.KEY / preset.KEY where both have it); "
+                "applied after the scenario and the preset's own env fields")
+    else:
+        scenario = ("evaluate on this course (dg.SCENARIOS, listed below) with the run's preset env fields and "
+                    "obs mode (default: the run's own course at its scenario's speeds)")
+        keys = "an EnvParams field, applied last (on the scenario, or on the run's own course)"
+    ap.add_argument("--scenario", default=None, metavar="NAME", help=scenario)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help=f"repeatable; KEY {keys}; vectors as a,b,c, imm_transition's 2x2 row by row as a,b,c,d")
+
+    class Help(argparse.Action):
+        def __call__(self, parser, namespace, values, option_string=None):
+            parser.epilog = "\n".join(filter(None, [parser.epilog, help_text()]))
+            parser.print_help()
+            parser.exit()
+
+    ap.add_argument("-h", "--help", action=Help, nargs=0, default=argparse.SUPPRESS, dest=argparse.SUPPRESS,
+                    help="show this help, the scenarios and the --set keys, and exit")
 
 
 class progress_printer:
