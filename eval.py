@@ -22,7 +22,10 @@ from dronegates_jax.cli import (add_course_flags, fail, prepare_jax_env, progres
                                 writable_dir)
 
 SWEEPS = ("speed",)
-DEFAULT_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+DEFAULT_DRONE_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+# up to x10: from x6 (0.18 m/s) the gates outrun the drone's lateral 0.10 m/s,
+# and only a prediction of where the gate will be gets it through
+DEFAULT_GATE_MULTS = [0.5, 1.0, 2.0, 4.0, 6.0, 10.0]
 
 
 def parse(argv):
@@ -33,8 +36,8 @@ def parse(argv):
     ap.add_argument("--out", default=None, help="output folder (default: the (first) run folder)")
     ap.add_argument("--episodes", type=int, default=1024, help="fresh episodes per evaluation / sweep cell")
     ap.add_argument("--sweep", default=None, help="'speed': drone x gate speed multipliers (Figure 9)")
-    ap.add_argument("--drone-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_MULTS}")
-    ap.add_argument("--gate-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_MULTS}")
+    ap.add_argument("--drone-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_DRONE_MULTS}")
+    ap.add_argument("--gate-mults", type=float, nargs="*", default=None, help=f"default {DEFAULT_GATE_MULTS}")
     ap.add_argument("--figures", action="store_true", help="write Figures 4-8 and an animation")
     ap.add_argument("--seed", type=int, default=0, help="evaluation key")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder, or 'off' "
@@ -60,9 +63,9 @@ def newest_run(runs_dir: Path) -> Path:
     return max(runs, key=lambda p: (p / "config.json").stat().st_mtime)
 
 
-def check_mults(name: str, values):
+def check_mults(name: str, values, default):
     if values is None:
-        return list(DEFAULT_MULTS)
+        return list(default)
     if len(values) == 0:
         fail(f"--{name} needs at least one multiplier")
     bad = [v for v in values if not v > 0]
@@ -79,8 +82,8 @@ def main(argv=None) -> int:
         fail(f"--episodes must be a positive integer, got {args.episodes}")
     if args.devices < 1:
         fail(f"--devices must be a positive integer, got {args.devices}")
-    drone_mults = check_mults("drone-mults", args.drone_mults)
-    gate_mults = check_mults("gate-mults", args.gate_mults)
+    drone_mults = check_mults("drone-mults", args.drone_mults, DEFAULT_DRONE_MULTS)
+    gate_mults = check_mults("gate-mults", args.gate_mults, DEFAULT_GATE_MULTS)
     if args.figures and (args.set or args.scenario):
         fail("--figures draws the run's own course at nominal speeds; drop --set and --scenario")
     run_dirs = [Path(r) for r in args.run] if args.run else [newest_run(Path(args.runs_dir))]

@@ -1,14 +1,18 @@
 """The observation ablation the paper implies: obs modes none / cv / imm /
-oracle, several seeds each, at gate speed x1 and x3.
+oracle, several seeds each, on each scenario, with the default preset and
+with its aim prior off (``aim_gain = 0``: the prior steers at the prediction,
+so it could make a prediction look useful by itself).
 
-    python benchmarks/ablation.py [--modes none cv imm oracle] [--seeds 0 1 2 3 4] [--gate-mults 1 3]
+    python benchmarks/ablation.py [--scenarios paper intercept] [--variants default no-aim]
+                                  [--modes none cv imm oracle] [--seeds 0 1 2 3 4] [--gate-mults 1]
 
-Each cell trains `train.py --num-envs 1024` (300k steps, preset fast) with that
-observation mode, trained and evaluated at that gate speed, and reports the
-success rate on 1,024 fresh episodes (mean +- std over seeds) and steps-to-90 %:
-the env steps at the first epoch-end whose 64-episode evaluation reached 90 %
-success (None if it never did). Saves benchmarks/results/ablation.json and
-prints a Markdown table.
+Each cell trains `train.py --num-envs 1024 --scenario S` (300k steps, preset
+fast) with that observation mode, trained and evaluated at that multiple of
+the scenario's gate speed, and reports the success rate on 1,024 fresh
+episodes (mean +- std over seeds) and steps-to-90 %: the env steps at the
+first epoch-end whose 128-episode evaluation reached 90 % success (None if it
+never did). The arms of one table differ only in the observation mode.
+Saves benchmarks/results/ablation.json and prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import json
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,14 +31,22 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._common import machine, save_json, train_process  # noqa: E402
 
 
-def run_cell(mode: str, seed: int, gate_mult: float, work: Path, cache: str | None) -> dict:
-    r = train_process(["--obs-mode", mode, "--seed", str(seed), "--gate-speed-mult", str(gate_mult)],
-                      work / f"{mode}-g{gate_mult}-s{seed}", cache)
+VARIANTS = {"default": [], "no-aim": ["--set", "aim_gain=0"]}
+
+
+def run_cell(scenario: str, variant: str, mode: str, seed: int, gate_mult: float, work: Path,
+             cache: str | None) -> dict:
+    args = ["--scenario", scenario, "--obs-mode", mode, "--seed", str(seed), *VARIANTS[variant]]
+    if gate_mult != 1.0:
+        base = float(__import__("dronegates_jax").SCENARIOS[scenario].gate_speed_mult)
+        args += ["--gate-speed-mult", str(gate_mult * base)]
+    r = train_process(args, work / f"{scenario}-{variant}-{mode}-g{gate_mult}-s{seed}", cache)
     s, rows = r["summary"], r["metrics"]
     reach = [int(r["env_steps"]) for r in rows if float(r["success_rate"]) >= 0.9]
-    return {"obs_mode": mode, "seed": seed, "gate_speed_mult": gate_mult, "success_rate": s["success_rate"],
-            "steps_to_90": reach[0] if reach else None, "reward_per_action": s["reward_per_action"],
-            "mean_episode_length": s["mean_episode_length"], "env_steps": s["env_steps"]}
+    return {"scenario": scenario, "variant": variant, "obs_mode": mode, "seed": seed, "gate_speed_mult": gate_mult,
+            "success_rate": s["success_rate"], "steps_to_90": reach[0] if reach else None,
+            "reward_per_action": s["reward_per_action"], "mean_episode_length": s["mean_episode_length"],
+            "env_steps": s["env_steps"], "process_wall_s": r["process_wall_s"]}
 
 
 def table(cells: list[dict], modes, mults) -> str:
@@ -53,26 +66,42 @@ def table(cells: list[dict], modes, mults) -> str:
     return "\n".join(lines)
 
 
+def tables(cells: list[dict], modes, mults) -> str:
+    out = []
+    for sc in dict.fromkeys(c["scenario"] for c in cells):
+        for var in dict.fromkeys(c["variant"] for c in cells if c["scenario"] == sc):
+            sel = [c for c in cells if c["scenario"] == sc and c["variant"] == var]
+            out.append(f"\n{sc}, {var} preset ({'aim_gain = 0' if var == 'no-aim' else 'fast'}):\n")
+            out.append(table(sel, [m for m in modes if any(c["obs_mode"] == m for c in sel)], mults))
+    return "\n".join(out)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", nargs="+", default=["paper", "intercept"])
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--modes", nargs="+", default=["none", "cv", "imm", "oracle"])
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
-    ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0])
+    ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0],
+                    help="multiples of each scenario's own gate speed")
     ap.add_argument("--cache", default=None, help="compilation cache (default: the trainer's)")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="ablation-"))
     cells = []
-    for m in args.gate_mults:
-        for mode in args.modes:
-            for seed in args.seeds:
-                c = run_cell(mode, seed, m, work, args.cache)
-                cells.append(c)
-                print(json.dumps(c), flush=True)
-    md = table(cells, args.modes, args.gate_mults)
+    t0 = time.perf_counter()
+    for sc in args.scenarios:
+        for var in args.variants:
+            for m in args.gate_mults:
+                for mode in args.modes:
+                    for seed in args.seeds:
+                        c = run_cell(sc, var, mode, seed, m, work, args.cache)
+                        cells.append(c)
+                        print(json.dumps(c), flush=True)
+    md = tables(cells, args.modes, args.gate_mults)
     print(md)
     path = save_json("ablation", {"benchmark": "ablation", "command": "python benchmarks/ablation.py "
                                   + " ".join(argv or sys.argv[1:]), "machine": machine(), "cells": cells,
-                                  "table_markdown": md})
+                                  "seconds": round(time.perf_counter() - t0, 1), "table_markdown": md})
     print(f"saved {path}")
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -27,6 +28,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
+from benchmarks._common import RESULTS, machine  # noqa: E402
+from dronegates_jax.io import write_json  # noqa: E402
 from dronegates_jax.scripted import steer_to_prediction  # noqa: E402
 
 
@@ -98,27 +101,88 @@ def only(pattern: int) -> tuple:
     return tuple(p)
 
 
+def batch_std(success: np.ndarray, batches: int = 8) -> float:
+    return float(np.std([b.mean() for b in np.array_split(success, batches)]))
+
+
+def run(scenario: str, gate_mults, modes, episodes: int, mixed_mults) -> tuple[list, list]:
+    """Per-pattern cells (error, success, mode probabilities) and mixed-course successes."""
+    base = dg.SCENARIOS[scenario]
+    cells, mixed = [], []
+    for g in sorted(set(gate_mults) | set(mixed_mults)):
+        for mode in modes:
+            p = base.replace(gate_speed_mult=g * base.gate_speed_mult, obs_mode=mode)
+            if g in mixed_mults:
+                ok = measure(p, jax.random.PRNGKey(1), episodes)["success"]
+                mixed.append({"scenario": scenario, "gate_speed_mult": g, "obs_mode": mode,
+                              "success": float(ok.mean()), "success_std": batch_std(ok)})
+            if g not in gate_mults:
+                continue
+            for pi, name in enumerate(dg.PATTERNS):
+                if name == "static":
+                    continue
+                r = measure(p.replace(pattern_probs=only(pi)), jax.random.PRNGKey(0), episodes)
+                probs = (np.nanmean(r["probs"], axis=(0, 1)).round(4).tolist() if r["probs"] is not None else None)
+                cells.append({"scenario": scenario, "gate_speed_mult": g, "obs_mode": mode, "pattern": name,
+                              "error_m": float(np.nanmean(r["errors"])), "success": float(r["success"].mean()),
+                              "mode_probs": probs,
+                              "models": list(p.imm_models) if mode == "imm" else ([] if mode != "cv" else ["cv"])})
+    return cells, mixed
+
+
+def tables(cells: list, mixed: list) -> str:
+    out = []
+    for sc in dict.fromkeys(c["scenario"] for c in cells):
+        modes = list(dict.fromkeys(c["obs_mode"] for c in cells if c["scenario"] == sc))
+        out.append(f"\n{sc}: error at the actual crossing, m (scripted flyer's success on that pattern)\n")
+        out.append("| gates | pattern | " + " | ".join(modes) + " | imm / cv | imm mode probabilities |")
+        out.append("|---|---|" + "---|" * (len(modes) + 2))
+        keys = dict.fromkeys((c["gate_speed_mult"], c["pattern"]) for c in cells if c["scenario"] == sc)
+        for g, pat in keys:
+            row = {c["obs_mode"]: c for c in cells if (c["scenario"], c["gate_speed_mult"], c["pattern"]) == (sc, g, pat)}
+            ratio = row["imm"]["error_m"] / row["cv"]["error_m"] if "imm" in row and "cv" in row else float("nan")
+            probs = ""
+            if "imm" in row and row["imm"]["mode_probs"]:
+                probs = ", ".join(f"{m} {v:.2f}" for m, v in zip(row["imm"]["models"], row["imm"]["mode_probs"]))
+            out.append(f"| x{g:g} | {pat} | " + " | ".join(
+                f"{row[m]['error_m']:.3f} ({100 * row[m]['success']:.0f} %)" for m in modes) + f" | {ratio:.2f} | {probs} |")
+    for sc in dict.fromkeys(m["scenario"] for m in mixed):
+        modes = list(dict.fromkeys(m["obs_mode"] for m in mixed if m["scenario"] == sc))
+        out.append(f"\n{sc}: scripted flyer's success on the course's own pattern mix\n")
+        out.append("| gates | " + " | ".join(modes) + " |")
+        out.append("|---|" + "---|" * len(modes))
+        for g in dict.fromkeys(m["gate_speed_mult"] for m in mixed if m["scenario"] == sc):
+            row = {m["obs_mode"]: m for m in mixed if (m["scenario"], m["gate_speed_mult"]) == (sc, g)}
+            out.append(f"| x{g:g} | " + " | ".join(
+                f"{100 * row[m]['success']:.1f} ± {100 * row[m]['success_std']:.1f} %" for m in modes) + " |")
+    return "\n".join(out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=1024)
-    ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0, 6.0])
+    ap.add_argument("--scenarios", nargs="+", default=["paper", "intercept"])
+    ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0, 6.0],
+                    help="per-pattern cells at these multiples of each scenario's gate speed")
+    ap.add_argument("--mixed-mults", type=float, nargs="+", default=[1.0, 3.0, 6.0, 10.0],
+                    help="the scripted flyer on the course's pattern mix (paper); intercept: x1 only")
     ap.add_argument("--modes", nargs="+", default=["none", "cv", "imm", "oracle"])
-    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--out", default=str(RESULTS / "prediction.json"))
     args = ap.parse_args(argv)
-    base = dg.SCENARIOS[args.scenario]
-    for g in args.gate_mults:
-        for mode in args.modes:
-            cells = []
-            for pi, name in enumerate(dg.PATTERNS):
-                p = base.replace(gate_speed_mult=g, obs_mode=mode, pattern_probs=only(pi))
-                r = measure(p, jax.random.PRNGKey(0), args.episodes)
-                e = np.nanmean(r["errors"])
-                pr = np.nanmean(r["probs"], axis=(0, 1)) if r["probs"] is not None else []
-                cells.append(f"{name} {e:.3f} ({100*r['success'].mean():.0f}%)" +
-                             (f" p={np.round(pr, 2).tolist()}" if len(pr) > 1 else ""))
-            pm = base.replace(gate_speed_mult=g, obs_mode=mode)
-            succ = measure(pm, jax.random.PRNGKey(1), args.episodes)["success"].mean()
-            print(f"x{g:g} {mode:6s} mix {100*succ:5.1f}% | " + " | ".join(cells), flush=True)
+    t0 = time.perf_counter()
+    cells, mixed = [], []
+    for sc in args.scenarios:
+        mults = args.gate_mults if sc == "paper" else [1.0]
+        c, m = run(sc, mults, args.modes, args.episodes, args.mixed_mults if sc == "paper" else [1.0])
+        cells += c
+        mixed += m
+        print(tables(c, m), flush=True)
+    md = tables(cells, mixed)
+    write_json(Path(args.out), {"benchmark": "prediction", "command": "python benchmarks/prediction.py "
+                                + " ".join(argv or sys.argv[1:]), "machine": machine(),
+                                "episodes": args.episodes, "seconds": round(time.perf_counter() - t0, 1),
+                                "cells": cells, "mixed": mixed, "table_markdown": md})
+    print(f"saved {args.out} ({time.perf_counter() - t0:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -122,7 +122,7 @@ def to_theta(params: dg.EnvParams, mode: str) -> dict:
 def from_theta(params: dg.EnvParams, mode: str, theta: dict) -> dg.EnvParams:
     if mode == "cv":
         return params.replace(cv_q=jnp.exp(theta["log_q"][0]))
-    rated = jnp.asarray([m in ("singer", "harmonic") for m in params.imm_models])
+    rated = jnp.asarray([m != "cv" for m in params.imm_models])
     return params.replace(imm_q=jnp.exp(theta["log_q"]), imm_transition=jax.nn.softmax(theta["logits"], axis=1),
                           imm_rates=jnp.where(rated, jnp.exp(theta["log_rates"]), 0.0))
 
@@ -148,18 +148,24 @@ def evaluate(params: dg.EnvParams, mode: str, data) -> dict:
     return res
 
 
-def fit(params: dg.EnvParams, mode: str, data, weights, steps: int, lr: float) -> tuple[dg.EnvParams, list]:
+def fit(params: dg.EnvParams, mode: str, data, baseline, steps: int, lr: float,
+        hinge: float = 0.0) -> tuple[dg.EnvParams, list]:
+    """Fits ``mode``'s filter: minimises the mean over cells (gate speed x
+    pattern) of its error relative to ``baseline`` (that cell's error of
+    another predictor), plus ``hinge`` x the mean excess of that ratio over 1
+    (a cell where the fit would be worse than the baseline costs more)."""
     theta = to_theta(params, mode)
 
     def loss(theta):
         p0 = from_theta(params, mode, theta).replace(obs_mode=mode)
         total = 0.0
-        for ((g, pat), d), w in zip(data, weights):
+        for ((g, pat), d), b in zip(data, baseline):
             p = p0.replace(gate_speed_mult=g)
-            total = total + w * jnp.mean(window_errors(filter_config(p), p, *d)[0])
+            ratio = jnp.mean(window_errors(filter_config(p), p, *d)[0]) / b
+            total = total + (ratio + hinge * jax.nn.relu(ratio - 1.0)) / len(data)
         return total
 
-    opt = optax.adam(lr)
+    opt = optax.adam(optax.exponential_decay(lr, steps, 0.1))  # lr -> lr / 10 over the fit
     opt_state = opt.init(theta)
 
     @jax.jit
@@ -175,3 +181,74 @@ def fit(params: dg.EnvParams, mode: str, data, weights, steps: int, lr: float) -
         if i % 25 == 0 or i == steps - 1:
             print(f"  {mode} step {i:4d} loss {float(value):.4f}", flush=True)
     return from_theta(params, mode, theta), history
+
+
+def fields(params: dg.EnvParams) -> dict:
+    """The filter fields of ``params`` as JSON (what to put in EnvParams / SCENARIOS)."""
+    return {"imm_models": list(params.imm_models), "imm_q": np.asarray(params.imm_q).tolist(),
+            "imm_rates": np.asarray(params.imm_rates).tolist(),
+            "imm_transition": np.asarray(params.imm_transition).round(6).tolist(), "cv_q": float(params.cv_q)}
+
+
+def table(params: dg.EnvParams, fitted: dg.EnvParams, test) -> tuple[str, list]:
+    rows, lines = [], ["| gates | pattern | none | cv | imm | imm / cv | imm mode probabilities |", "|---|---|---|---|---|---|---|"]
+    rn, rc, ri = (evaluate(fitted, m, test) for m in ("none", "cv", "imm"))
+    for g, pat in rn:
+        k = (g, pat)
+        probs = ", ".join(f"{m} {p:.2f}" for m, p in zip(fitted.imm_models, ri[k][1]))
+        rows.append({"gate_speed_mult": g, "pattern": dg.PATTERNS[pat], "none": rn[k][0], "cv": rc[k][0],
+                     "imm": ri[k][0], "imm_mode_probs": ri[k][1]})
+        lines.append(f"| x{g:g} | {dg.PATTERNS[pat]} | {rn[k][0]:.3f} | {rc[k][0]:.3f} | {ri[k][0]:.3f} | "
+                     f"{ri[k][0] / rc[k][0]:.2f} | {probs} |")
+    return "\n".join(lines), rows
+
+
+def main(argv=None) -> None:
+    from benchmarks._common import machine, save_json
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--gate-mults", type=float, nargs="+", default=None,
+                    help="multiples of the scenario's gate speed to fit over (default: paper 1 3, others 1)")
+    ap.add_argument("--models", nargs="+", default=None, help="the IMM's models (default: the scenario's)")
+    ap.add_argument("--tracks", type=int, default=256, help="windows per (gate speed, pattern) to fit on")
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--lr", type=float, default=0.1)
+    ap.add_argument("--hinge", type=float, default=4.0, help="extra cost of a cell where imm is worse than cv")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    params = dg.SCENARIOS[args.scenario]
+    if args.models:
+        M = len(args.models)
+        T = np.full((M, M), 0.05 / max(M - 1, 1), np.float32)
+        np.fill_diagonal(T, 0.95 if M > 1 else 1.0)
+        start = {"cv": (1e-8, 0.0), "ca": (1e-5, 0.2), "harmonic": (3e-6, 0.3)}
+        params = params.replace(imm_models=tuple(args.models), imm_transition=T,
+                                imm_q=np.asarray([start[m][0] for m in args.models], np.float32),
+                                imm_rates=np.asarray([start[m][1] for m in args.models], np.float32))
+    mults = args.gate_mults or ([1.0, 3.0] if args.scenario == "paper" else [1.0])
+    mults = [m * float(params.gate_speed_mult) for m in mults]
+    patterns = [i for i, name in enumerate(dg.PATTERNS) if name != "static" and float(params.pattern_probs[i]) > 0]
+    data = dataset(params, jax.random.PRNGKey(0), args.tracks, mults, patterns)
+    test = dataset(params, jax.random.PRNGKey(1), 2 * args.tracks, mults, patterns)
+    before, _ = table(params, params, test)
+    print("before:\n" + before, flush=True)
+    # the cv mode's filter first, against no prediction; then the IMM against that tuned cv
+    none = evaluate(params, "none", data)
+    params, cv_loss = fit(params, "cv", data, [none[k][0] for k, _ in data], args.steps, args.lr)
+    cv = evaluate(params, "cv", data)
+    fitted, imm_loss = fit(params, "imm", data, [cv[k][0] for k, _ in data], args.steps, args.lr, args.hinge)
+    after, rows = table(params, fitted, test)
+    print("after (held-out windows):\n" + after)
+    print("fitted:", fields(fitted))
+    path = save_json(f"tune_imm_{args.scenario}", {
+        "benchmark": "tune_imm", "command": "python benchmarks/tune_imm.py " + " ".join(argv or sys.argv[1:]),
+        "machine": machine(), "scenario": args.scenario, "gate_speed_mults": mults, "steps": args.steps,
+        "hinge": args.hinge, "fitted": fields(fitted), "loss_cv": [cv_loss[0], cv_loss[-1]],
+        "loss_imm": [imm_loss[0], imm_loss[-1]], "table_before": before, "table_after": after, "rows": rows,
+        "seconds": round(time.perf_counter() - t0, 1)})
+    print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -17,7 +17,7 @@ ACTION_SIZE = 3
 _ATTRS = {
     "EnvParams": "dronegates_jax.params", "OBS_MODES": "dronegates_jax.params", "PATTERNS": "dronegates_jax.params",
     "EnvState": "dronegates_jax.env", "reset": "dronegates_jax.env", "step": "dronegates_jax.env",
-    "OBS_SIZE": "dronegates_jax.env", "OUTCOMES": "dronegates_jax.env",
+    "OBS_SIZE": "dronegates_jax.env", "OUTCOMES": "dronegates_jax.env", "PAPER_FILTER": "dronegates_jax.scenarios",
     "SCENARIOS": "dronegates_jax.scenarios",
     "load_run": "dronegates_jax.run_folder", "evaluate": "dronegates_jax.evaluation",
 }

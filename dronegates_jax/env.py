@@ -19,13 +19,14 @@ from dronegates_jax import imm, trajectory
 from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
 from dronegates_jax.params import HORIZON_GRID, EnvParams
 
-OBS_SIZE = 19
+OBS_SIZE = 20
 """Length of the observation vector, the same in every observation mode."""
 CROSSING_OFFSET = slice(12, 15)
 """Observation slots of the predicted crossing point minus the drone (x, y, z), as 2 * m / box."""
-HORIZON, GATES_PASSED = 15, 16
-"""Observation slots of the crossing time (steps / max_horizon) and of the
-gates passed (/ number of gates)."""
+HORIZON, GATES_PASSED, PACE = 15, 16, 19
+"""Observation slots of the crossing time (steps / max_horizon), of the gates
+passed (/ number of gates) and of the pace: the fraction of full x speed that
+reaches the active gate's plane at the crossing time."""
 
 OUTCOMES = ("running", "success", "boundary", "missed_gate", "timeout", "infeasible")
 """Values of ``info["outcome"]`` / ``state.outcome``, by index."""
@@ -71,7 +72,8 @@ def filter_config(params: EnvParams) -> imm.IMMConfig | None:
     Its measurement std is floored at 1 mm so that a noiseless sensor keeps the
     innovation covariance positive definite."""
     common = dict(meas_std=jnp.maximum(params.meas_noise_std, 1e-3),
-                  init_std=params.imm_init_std, dt=params.dt)
+                  init_std=params.imm_init_std, dt=params.dt, bounds=gates_lib.bounds(params),
+                  prediction=params.imm_prediction)
     if params.obs_mode == "imm":
         M = len(params.imm_models)
         return imm.IMMConfig(transition=params.imm_transition, init_mode_probs=jnp.full(M, 1.0 / M, jnp.float32),
@@ -234,7 +236,9 @@ def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Arra
     position / box; [15] horizon / max_horizon; [16] gates passed / number of
     gates; [17] steps / max_steps; [18] lateral shortfall (how far full speed
     would miss the ring at the predicted crossing point, ``lateral_shortfall``)
-    / box y. After the last gate the "gate" is the point straight ahead on
+    / box y; [19] pace: x distance to the plane / (k x full x speed a step),
+    clipped to [0, 1] (the x action that reaches the plane at the crossing
+    time k). After the last gate the "gate" is the point straight ahead on
     x = end_x."""
     box = params.box_size
     scale = lambda p: 2.0 * p / box - 1.0  # noqa: E731
@@ -243,6 +247,7 @@ def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Arra
     pred3 = jnp.concatenate([target[:1], pred])
     avg = state.path_length / jnp.maximum(state.steps, 1) / params.dt
     gate_vel = jnp.where(done_all, 0.0, state.meas_vel)
+    per_step_x = params.v_max[0] * params.drone_speed_mult * params.dt
     parts = [
         scale(state.pos), scale(target),
         (jnp.linalg.norm(target - state.pos) / box[0])[None],
@@ -254,6 +259,7 @@ def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Arra
         (state.gates_passed / params.num_gates)[None],
         (state.steps / params.max_steps)[None],
         (lateral_shortfall(pred3 - state.pos, params) / box[1])[None],
+        jnp.clip((pred3[0] - state.pos[0]) / (jnp.maximum(k, 1.0) * per_step_x), 0.0, 1.0)[None],
     ]
     return jnp.concatenate([jnp.asarray(p, jnp.float32).reshape(-1) for p in parts])
 

@@ -12,10 +12,11 @@ Every model acts on each axis alike: ``F = F3 kron I2`` with a 3x3 ``F3`` over
 
 - ``cv``: constant velocity; the acceleration rows are zeroed, so mixing with
   the 3rd-order models is defined (filterpy's advice). The paper's pair, with ``ca``.
-- ``ca``: constant acceleration (eq. 12-13).
-- ``singer``: Singer's manoeuvring target, an acceleration that decays as
-  exp(-rate t) (rate in 1/s): over a long horizon it adds a velocity of
-  acceleration / rate instead of growing without bound as CA does.
+- ``ca``: constant acceleration (eq. 12-13) with ``rate`` 0 (the paper's);
+  with ``rate`` > 0 (1/s) a manoeuvre that fades: the acceleration relaxes as
+  exp(-rate t) and the velocity it built relaxes with it (dv/dt = a - rate v,
+  da/dt = -rate a), so over a long horizon a target that keeps changing
+  direction is not extrapolated as far as CA would.
 - ``harmonic``: motion about a fixed centre at angular rate ``rate`` (rad/s),
   acceleration = -rate^2 (position - centre), i.e. d(acc)/dt = -rate^2 velocity:
   a circle or a sinusoid, with the centre implied by the state
@@ -60,12 +61,15 @@ class IMMConfig:
         default_factory=lambda: np.asarray([0.5, 0.05, 0.001], np.float32))  # prior std (pos, vel, acc)
     dt: jax.Array = struct.field(default_factory=lambda: np.float32(1.0))  # s
     models: tuple[str, ...] = struct.field(pytree_node=False, default=("cv", "ca"))
-    # (M,) each model's rate: singer 1/s, harmonic rad/s; unused by cv and ca (None: zeros)
+    # (M,) each model's rate: ca 1/s (0 = the paper's CA), harmonic rad/s; unused by cv (None: zeros)
     rates: jax.Array | None = None
     # How ``predict`` looks ahead: "switching" (the models keep switching by
     # ``transition`` over the horizon) or "frozen" (the paper's: each model
     # extrapolated alone, weighted by today's mode probabilities).
     prediction: str = struct.field(pytree_node=False, default="switching")
+    # ((2,), (2,)) m: the target bounces off the box [lo, hi] in (y, z), as the
+    # env's gates do; None: an unbounded plane (filterpy's model, the tests')
+    bounds: tuple[jax.Array, jax.Array] | None = None
 
     @classmethod
     def cv_only(cls, q: float = 1e-5, **kwargs) -> "IMMConfig":
@@ -92,32 +96,31 @@ class IMMState:
 # --- model matrices ------------------------------------------------------------
 
 
-def _series_or(x: jax.Array, small: jax.Array, exact) -> jax.Array:
-    """exact(x) where |x| is not small, else the series ``small`` (float32 cancellation)."""
-    tiny = jnp.abs(x) < 1e-2
-    return jnp.where(tiny, small, exact(jnp.where(tiny, 1.0, x)))
-
-
 def _f3(kind: str, rate: jax.Array, t: jax.Array) -> list[list]:
     """The 3x3 per-axis transition F3 of one model over t seconds (t, rate may
     be traced), as nested lists whose structural zeros and ones are Python
-    numbers (so that products with them vanish from the program).
+    numbers (so that products with them vanish from the program): exp(A t)
+    for the model's generator A (the tests compare with expm).
     F3(t1) F3(t2) = F3(t1 + t2) for every model but cv at t = 0 (its
     acceleration row is zero, not one), so k steps are F3(k dt)."""
     t = jnp.asarray(t)
     if kind == "cv":  # y += t vy; acceleration forgotten (rows zeroed)
         return [[1.0, t, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]]
-    if kind == "ca":  # eq. 12-13
-        return [[1.0, t, 0.5 * t * t], [0.0, 1.0, t], [0.0, 0.0, 1.0]]
-    r = jnp.maximum(jnp.asarray(rate, t.dtype), _RATE_FLOOR)
+    r = jnp.asarray(rate, t.dtype)
     x = r * t
-    if kind == "singer":
+    if kind == "ca":  # dv/dt = a - rate v, da/dt = -rate a; rate 0: eq. 12-13 exactly
+        # Where x is small the series (float32 would cancel); elsewhere the
+        # closed form, fed safe values where it is not used (no NaN gradients).
+        tiny = jnp.abs(x) < 1e-2
+        xs, rs = jnp.where(tiny, 1.0, x), jnp.where(tiny, 1.0, r)
         decay = jnp.exp(-x)
-        # (x - 1 + e^-x) / r^2 and (1 - e^-x) / r, by series where x is small
-        pa = _series_or(x, t * t * (0.5 - x / 6.0 + x * x / 24.0), lambda y: (y + jnp.expm1(-y)) / (r * r))
-        va = _series_or(x, t * (1.0 - 0.5 * x + x * x / 6.0), lambda y: -jnp.expm1(-y) / r)
-        return [[1.0, t, pa], [0.0, 1.0, va], [0.0, 0.0, decay]]
-    if kind == "harmonic":
+        pv = jnp.where(tiny, t * (1.0 - 0.5 * x + x * x / 6.0), -jnp.expm1(-xs) / rs)
+        pa = jnp.where(tiny, t * t * (0.5 - x / 3.0 + x * x / 8.0),  # (1 - e^-x (1 + x)) / r^2
+                       (-jnp.expm1(-xs) - xs * jnp.exp(-xs)) / (rs * rs))
+        return [[1.0, pv, pa], [0.0, decay, t * decay], [0.0, 0.0, decay]]
+    if kind == "harmonic":  # d(acc)/dt = -rate^2 vel: about the centre pos + acc / rate^2
+        r = jnp.maximum(r, _RATE_FLOOR)
+        x = r * t
         c, sn = jnp.cos(x), jnp.sin(x)
         half = jnp.sin(0.5 * x)
         return [[1.0, sn / r, 2.0 * half * half / (r * r)], [0.0, c, sn / r], [0.0, -r * sn, c]]
@@ -187,6 +190,20 @@ def _predict(m: jax.Array, P: jax.Array, F3: list[list], Q: jax.Array):
     """One model's prior F m, F P F' + Q: (6,), (6, 6)."""
     FP = _apply_F(P, F3, axis=-2)
     return _apply_F(m, F3, axis=-1), _symmetrize(_apply_F(FP, F3, axis=-1) + Q)
+
+
+def _reflect(m: jax.Array, P: jax.Array, lo: jax.Array, hi: jax.Array):
+    """A prior (6,), (6, 6) whose position left [lo, hi] reflected back, as an
+    elastic bounce does to the target: position mirrored, velocity and
+    acceleration of that axis negated; the covariance through the same sign
+    flips (the reflection's Jacobian), so it stays what it was inside."""
+    pos = m[:DIM_Z]
+    above, below = pos > hi, pos < lo
+    flip = jnp.where(above | below, -1.0, 1.0).astype(m.dtype)  # (2,)
+    pos = jnp.where(above, 2.0 * hi - pos, jnp.where(below, 2.0 * lo - pos, pos))
+    sign = jnp.tile(flip, 3)  # (6,): [y, z] of each block
+    m = jnp.concatenate([pos, m[DIM_Z:] * sign[DIM_Z:]])
+    return m, P * sign[:, None] * sign[None, :]
 
 
 def _cholesky2(S: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -296,6 +313,8 @@ def step(state: IMMState, z: jax.Array, cfg: IMMConfig, has_measurement: jax.Arr
     means, covs, ll = [], [], []
     for i, kind in enumerate(cfg.models):
         m_pred, P_pred = _predict(means0[i], covs0[i], _f3(kind, cfg.rate(i), dt), Q[i])
+        if cfg.bounds is not None:
+            m_pred, P_pred = _reflect(m_pred, P_pred, *(jnp.asarray(b, dtype) for b in cfg.bounds))
         m_post, P_post, lik = _condition_on(m_pred, P_pred, R, z)
         means.append(jnp.where(has, m_post, m_pred))
         covs.append(jnp.where(has, P_post, P_pred))

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from dronegates_jax import env as core
 from dronegates_jax._brax import ppo_networks, running_statistics
 
+PACE_CAP = 0.995  # the tanh-Gaussian's pre-squash mean for the pace stays finite: atanh(0.995) = 3.0
 ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}
 DISTRIBUTIONS = ("normal", "tanh_normal")  # Brax's: an unsquashed Gaussian (SB3's), a tanh-squashed one
 INITS = ("lecun", "sb3")  # Brax's default (lecun uniform), or SB3's orthogonal initialisation
@@ -40,7 +41,9 @@ def check_network_spec(spec: dict[str, Any]) -> None:
 def network_factory(spec: dict[str, Any]) -> Callable:
     """Brax ``network_factory`` for a resolved preset: hidden sizes, activation,
     action distribution, initialisation, the initial forward bias and the aim
-    prior (``aim_gain``, pre-squash action per unit of observation[13:15]; 0 = off)."""
+    prior (``aim_gain``: lateral pre-squash action per unit of
+    observation[13:15], and the x action starting at the pace, observation[19];
+    0 = off)."""
     kw = dict(policy_hidden_layer_sizes=tuple(spec["hidden"]), value_hidden_layer_sizes=tuple(spec["hidden"]),
               activation=ACTIVATIONS[spec["activation"]], distribution_type=spec["distribution"])
     if spec["distribution"] == "normal":
@@ -66,11 +69,17 @@ def network_factory(spec: dict[str, Any]) -> Callable:
                 # raw observation, not normalised) plus what the network
                 # learns. Without it a seed may spend most of its 300k steps
                 # learning which way to steer (README, "Making the course learnable").
+                # And in time: the x mean starts at the observation's pace,
+                # which reaches the gate's plane when the prediction says the
+                # gate will be at that point (2 % early against round-off).
                 out = policy.apply(processor_params, policy_params, obs)
-                prior = aim * obs[..., core.CROSSING_OFFSET][..., 1:]
-                if isinstance(out, tuple):  # "normal": (mean, std)
-                    return out[0].at[..., 1:3].add(prior), out[1]
-                return out.at[..., 1:3].add(prior)  # "tanh_normal": [loc (3), scale (3)]
+                lateral = aim * obs[..., core.CROSSING_OFFSET][..., 1:]
+                pace = jnp.clip(1.02 * obs[..., core.PACE], 0.0, PACE_CAP)
+                if isinstance(out, tuple):  # "normal": (mean, std), the mean is the action
+                    prior = jnp.concatenate([pace[..., None], lateral], axis=-1)
+                    return out[0] + prior, out[1]
+                prior = jnp.concatenate([jnp.arctanh(pace)[..., None], lateral], axis=-1)
+                return out.at[..., :3].add(prior)  # "tanh_normal": [loc (3), scale (3)], squashed by tanh
 
         if bias:
             # The Gaussian's mean head is Dense_0; the tanh-Gaussian's is its MLP's last layer.

@@ -21,6 +21,8 @@ from flax import struct
 
 OBS_MODES = ("imm", "cv", "none", "oracle")
 HORIZON_MODES = ("intercept", "paper")
+PREDICTIONS = ("switching", "frozen")
+"""Filter look-ahead rules (``EnvParams.imm_prediction``, imm.predict)."""
 """Crossing-time rules (``EnvParams.horizon_mode``): the intercept (default) or Algorithm 2."""
 HORIZON_GRID = 128
 """The intercept rule searches crossing times 0..HORIZON_GRID-1 steps (a static
@@ -29,7 +31,7 @@ size); ``max_horizon`` must stay below it."""
 Kalman filter, no prediction (the current measured gate position stands in for
 it), and an oracle (the true gate position at the predicted crossing time)."""
 
-FILTER_MODELS = ("cv", "ca", "singer", "harmonic")
+FILTER_MODELS = ("cv", "ca", "harmonic")
 """Motion models the IMM can hold (imm.py explains each)."""
 
 PATTERNS = ("static", "bounce", "sinusoid", "circle", "manoeuvre")
@@ -86,14 +88,16 @@ class EnvParams:
     # --- gate filters (eq. 8-15; imm.py) -------------------------------------------
     # The IMM's models (static: they fix the filter's shapes), in imm.MODELS'
     # names; the paper's pair is ("cv", "ca"). Per model: process noise q
-    # ((m/s^2)^2, see imm._noise_gain) and rate (singer 1/s, harmonic rad/s, 0
-    # for cv and ca); transition (M, M), row = from, column = to.
+    # ((m/s^2)^2, see imm._noise_gain) and rate (ca: 1/s a manoeuvre fades at,
+    # 0 = the paper's CA; harmonic: rad/s; cv: unused); transition (M, M), row = from.
+    # Defaults: the paper's pair, tuned for this course (benchmarks/tune_imm.py;
+    # PAPER_FILTER in scenarios.py holds the paper's own values).
     imm_transition: jax.Array = struct.field(
-        default_factory=lambda: np.asarray([[0.925, 0.075], [0.075, 0.925]], np.float32)
+        default_factory=lambda: np.asarray([[0.997, 0.003025], [0.08846, 0.9115]], np.float32)
     )  # (M, M), row = from, column = to
-    imm_q: jax.Array = _f32(1e-5, 1e-7)  # (M,)
-    imm_rates: jax.Array = _f32(0.0, 0.0)  # (M,)
-    cv_q: jax.Array = _f32(1e-5)  # (m/s^2)^2, the single filter of obs_mode "cv"
+    imm_q: jax.Array = _f32(8.571e-10, 3.712e-06)  # (M,)
+    imm_rates: jax.Array = _f32(0, 0.1115)  # (M,)
+    cv_q: jax.Array = _f32(3.33e-05)  # (m/s^2)^2, the single filter of obs_mode "cv"
     imm_init_std: jax.Array = _f32(0.5, 0.05, 0.001)  # prior std (m, m/s, m/s^2) at a gate change
     # --- reward (eq. 6) --------------------------------------------------------
     reward_gate: jax.Array = _f32(25.0)  # G_c
@@ -115,6 +119,9 @@ class EnvParams:
     # can be at the predicted centre, env.intercept) or "paper" (Algorithm 2)
     horizon_mode: str = struct.field(pytree_node=False, default="intercept")
     imm_models: tuple[str, ...] = struct.field(pytree_node=False, default=("cv", "ca"))
+    # how the filters predict ahead: "switching" (the models keep switching over
+    # the horizon, imm.predict) or "frozen" (the paper's: each extrapolated alone)
+    imm_prediction: str = struct.field(pytree_node=False, default="switching")
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
@@ -132,6 +139,8 @@ class EnvParams:
             _bad(f"obs_mode={self.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
         if self.horizon_mode not in HORIZON_MODES:
             _bad(f"horizon_mode={self.horizon_mode!r} is unknown; use one of {', '.join(HORIZON_MODES)}")
+        if self.imm_prediction not in PREDICTIONS:
+            _bad(f"imm_prediction={self.imm_prediction!r} is unknown; use one of {', '.join(PREDICTIONS)}")
         models = tuple(self.imm_models)
         if not models or any(m not in FILTER_MODELS for m in models):
             _bad(f"imm_models={list(models)} must name at least one of {', '.join(FILTER_MODELS)}")
@@ -180,9 +189,9 @@ class EnvParams:
         p = v["pattern_probs"]
         if np.any(p < 0) or abs(p.sum() - 1) > 1e-4:
             _bad(f"pattern_probs={p.tolist()} must be >= 0 and sum to 1 (order: {', '.join(PATTERNS)})")
-        rated = [m for m, r in zip(models, v["imm_rates"]) if m in ("singer", "harmonic") and r <= 0]
+        rated = [m for m, r in zip(models, v["imm_rates"]) if m == "harmonic" and r <= 0]
         if rated:
-            _bad(f"imm_rates must be > 0 for the {', '.join(rated)} model(s), got {v['imm_rates'].tolist()}")
+            _bad(f"imm_rates must be > 0 for the harmonic model, got {v['imm_rates'].tolist()}")
         t = v["imm_transition"]
         if np.any(t < 0) or np.any(np.abs(t.sum(axis=1) - 1) > 1e-4):
             _bad(f"imm_transition={t.tolist()} must be >= 0 with each row (from-model) summing to 1")

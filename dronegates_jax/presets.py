@@ -28,18 +28,20 @@ PAPER = dict(
 # The default: what reached the highest success in 300k steps on this
 # machine (benchmarks/bench_train.py). Beyond the paper: a timeout is a
 # failure (-100, terminal, the elapsed-time fraction is in the observation),
-# potential-based lateral shaping (c = 2 per m, policy-invariant), the policy
-# starts with a forward-biased mean action (the course lies along +x), Brax's
+# potential-based lateral shaping (c = 2 per m, policy-invariant), Brax's
 # running observation normalisation, 8 minibatches of num_envs/8 envs x 5
 # steps, 5 passes, the learning rate falling linearly from 1e-3 to 0 over the
-# run, and a residual policy around proportional steering at the predicted
-# crossing point (aim_gain, networks.py). See README, "Making the course learnable".
+# run, and a residual policy around steering at the predicted crossing point
+# in space (proportional lateral steering) and in time (the x action starting
+# at the observation's pace) (aim_gain, networks.py); the pace replaced the
+# earlier forward bias of the x mean (0.55: 94.5 % against 97.7 % without it,
+# seed 0). See README, "Making the course learnable".
 FAST = dict(
     learning_rate=1e-3, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
     normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
     unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
     learning_rate_schedule="linear",
-    hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.55, aim_gain=20.0,
+    hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.0, aim_gain=20.0,
     env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.99),
 )
 PRESETS = {"paper": PAPER, "fast": FAST}

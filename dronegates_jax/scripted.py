@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, HORIZON
+from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, PACE
 from dronegates_jax.params import EnvParams
 
 
@@ -16,9 +16,12 @@ def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.2
     """Action (..., 3) in [-1, 1] for observation(s) (..., OBS_SIZE).
 
     Lateral: close the gap to the predicted crossing point at full speed.
-    Forward: full speed when the gap is under ``gap_slow`` m, otherwise slower
-    (down to 20 %) in proportion to the gap, so the drone does not reach the
-    plane before it has lined up."""
+    Forward: the observation's pace, so that the drone reaches the plane at the
+    crossing time, when the gate is predicted to be there. With Algorithm 2's
+    horizon (``horizon_mode="paper"``), which is no arrival time, full speed
+    when the gap is under ``gap_slow`` m, otherwise slower (down to 20 %) in
+    proportion to the gap, so the drone does not reach the plane before it has
+    lined up."""
     box = jnp.asarray(params.box_size)
     offset = obs[..., CROSSING_OFFSET] * box / 2.0  # predicted crossing point - drone, m
     per_step = jnp.asarray(params.v_max) * params.drone_speed_mult * params.dt  # m a step at full speed
@@ -27,11 +30,10 @@ def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.2
         gap = jnp.linalg.norm(offset[..., 1:], axis=-1)
         forward = jnp.where(gap > gap_slow, jnp.clip(1.0 - gap, 0.2, 1.0), 1.0)
     else:
-        # Reach the plane at the crossing time k the observation gives: the
-        # earliest step at which the predicted centre is within reach.
-        # (2 % early, so that float round-off does not leave the drone a hair
-        # short of the plane; full speed once every gate is passed.)
-        k = obs[..., HORIZON] * params.max_horizon
-        forward = jnp.clip(1.02 * offset[..., 0] / (jnp.maximum(k, 1.0) * per_step[0]), 0.0, 1.0)
+        # Reach the plane at the crossing time the observation gives (its
+        # pace: the earliest step at which the predicted centre is within
+        # reach), 2 % early so that float round-off does not leave the drone
+        # a hair short of the plane; full speed once every gate is passed.
+        forward = jnp.clip(1.02 * obs[..., PACE], 0.0, 1.0)
         forward = jnp.where(obs[..., GATES_PASSED] >= 1.0, 1.0, forward)
     return jnp.concatenate([forward[..., None], lateral], axis=-1)

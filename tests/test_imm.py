@@ -136,6 +136,28 @@ def test_transition_convention_row_is_from():
     np.testing.assert_allclose(np.asarray(state.mode_probs), np.array([0.25, 0.75]) @ cfg.transition, atol=1e-12)
 
 
+@pytest.mark.parametrize("kind, rate, A", [
+    ("cv", 0.0, None),
+    ("ca", 0.0, [[0, 1, 0], [0, 0, 1], [0, 0, 0]]),       # eq. 12-13
+    ("ca", 0.3, [[0, 1, 0], [0, -0.3, 1], [0, 0, -0.3]]),  # a fading manoeuvre
+    ("harmonic", 0.4, [[0, 1, 0], [0, 0, 1], [0, -0.16, 0]]),
+])
+@pytest.mark.parametrize("t", [1e-4, 0.005, 0.5, 1.0, 7.0])
+def test_model_transitions_are_the_exponential_of_their_generator(kind, rate, A, t):
+    from jax.scipy.linalg import expm
+
+    F3 = np.array([[float(v) for v in row] for row in imm._f3(kind, np.float64(rate), np.float64(t))])
+    if A is None:  # cv: constant velocity, the acceleration forgotten (its row zeroed)
+        expect = np.array([[1.0, t, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    else:
+        expect = np.asarray(expm(jnp.asarray(A, jnp.float64) * t))
+    np.testing.assert_allclose(F3, expect, rtol=1e-9, atol=1e-12)
+    # the 6x6 model matrix is that per axis: F3 kron I2 over [y, z, vy, vz, ay, az]
+    cfg = config64(models=(kind,), transition=np.ones((1, 1)), init_mode_probs=np.ones(1),
+                   process_noise=np.ones(1), rates=np.asarray([rate]), dt=np.float64(t))
+    np.testing.assert_allclose(np.asarray(imm.model_matrices(cfg)[0][0]), np.kron(expect, np.eye(2)), atol=1e-12)
+
+
 def filtered_state(cfg, seed=5, steps=40):
     _, zs = manoeuvring_track(seed, steps, 0.05)
     state = imm.init(jnp.asarray(zs[0]), cfg)
@@ -159,7 +181,7 @@ def test_frozen_prediction_is_each_model_extrapolated_alone():
     assert predict._cache_size() == 1
 
 
-@pytest.mark.parametrize("models, rates", [(("cv", "ca"), None), (("cv", "singer", "harmonic"), [0.0, 0.4, 0.3])])
+@pytest.mark.parametrize("models, rates", [(("cv", "ca"), None), (("cv", "ca", "harmonic"), [0.0, 0.4, 0.3])])
 def test_switching_prediction_is_filterpy_predicting_without_measurements(models, rates):
     # k predict-only IMM cycles in filterpy (mix, predict; the mode
     # probabilities become the predicted ones, as with a missing measurement),

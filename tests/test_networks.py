@@ -1,5 +1,6 @@
 """The policy network's priors: the aim prior adds exactly aim_gain * the
-crossing-point offset to the lateral means, and needs no parameters of its own."""
+crossing-point offset to the lateral means and starts the x mean at the
+observation's pace, and needs no parameters of its own."""
 
 
 import jax
@@ -23,7 +24,10 @@ def test_aim_prior_adds_gain_times_offset_to_the_lateral_means():
     with_aim = np.arctanh(np.asarray(jax.jit(make_apply_fn(spec))(params, obs), np.float64))
     without = np.arctanh(np.asarray(jax.jit(make_apply_fn(plain))(params, obs), np.float64))
     np.testing.assert_allclose(with_aim[:, 1:] - without[:, 1:], 20.0 * np.asarray(obs[:, 13:15]), atol=2e-4)
-    np.testing.assert_allclose(with_aim[:, 0], without[:, 0], atol=1e-6)  # x untouched
+    # x: the pre-squash mean moves by atanh of the pace (2 % early, kept below 1)
+    pace = np.clip(1.02 * np.asarray(obs[:, dg.env.PACE], np.float64), 0.0, 0.995)
+    assert (pace > 0).sum() > 10 and (pace == 0).sum() > 10  # both sides of the clip are exercised
+    np.testing.assert_allclose(with_aim[:, 0] - without[:, 0], np.arctanh(pace), atol=2e-4)
 
 
 def test_untrained_policy_steers_at_the_predicted_crossing_point():
@@ -39,8 +43,8 @@ def test_priors_with_the_paper_presets_gaussian():
     # The unsquashed Gaussian's network returns (mean, std) and keeps its mean head in Dense_0.
     spec = TrainConfig(preset="paper", overrides={"aim_gain": 5.0, "forward_bias": 0.5}).resolved()
     params = params_template(spec, seed=1)
-    obs = jnp.zeros((1, dg.OBS_SIZE)).at[0, 13].set(0.04)
+    obs = jnp.zeros((1, dg.OBS_SIZE)).at[0, 13].set(0.04).at[0, dg.env.PACE].set(0.25)
     action = np.asarray(jax.jit(make_apply_fn(spec))(params, obs))[0]
     # SB3's initialisation scales the mean head by 0.01, so the untrained network adds ~1e-4:
-    # the mean is the priors (forward bias on x, 5 * 0.04 on y)
-    np.testing.assert_allclose(action, [0.5, 0.2, 0.0], atol=1e-3)
+    # the mean is the priors (forward bias + 1.02 x the pace on x, 5 * 0.04 on y)
+    np.testing.assert_allclose(action, [0.5 + 1.02 * 0.25, 0.2, 0.0], atol=1e-3)

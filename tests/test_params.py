@@ -16,7 +16,9 @@ def test_defaults_are_the_papers_nominal_values():
     np.testing.assert_allclose(p.v_max, [0.15, 0.10, 0.10])
     np.testing.assert_allclose(p.gate_speed, 0.03)
     np.testing.assert_allclose(p.end_x, 9.5)
-    np.testing.assert_allclose(p.imm_transition, [[0.925, 0.075], [0.075, 0.925]])
+    # the paper's eq. 15 transition matrix, as PAPER_FILTER keeps it (the default is tuned)
+    np.testing.assert_allclose(p.replace(**dg.PAPER_FILTER).imm_transition, [[0.925, 0.075], [0.075, 0.925]])
+    assert p.imm_models == ("cv", "ca") and p.imm_prediction == "switching"
     np.testing.assert_allclose([p.reward_gate, p.reward_forward, p.reward_complete, p.penalty_collision,
                                 p.penalty_time], [25.0, 0.5, 100.0, -100.0, -0.65])
     assert p.num_gates == 3 and p.obs_mode == "imm"
@@ -27,7 +29,7 @@ def test_every_number_is_a_leaf_and_not_weak_typed():
     leaves = jax.tree.leaves(p)
     numeric = [f for f in dataclasses.fields(p) if f.metadata.get("pytree_node", True)]
     assert {f.name for f in dataclasses.fields(p)} - {f.name for f in numeric} == {
-        "obs_mode", "horizon_mode", "imm_models"}
+        "obs_mode", "horizon_mode", "imm_models", "imm_prediction"}
     assert len(leaves) == len(numeric) > 30
     for leaf in leaves:
         assert isinstance(leaf, np.ndarray | np.generic) and leaf.dtype == np.float32
