@@ -9,7 +9,7 @@ order, each step on top of the one before:
 
 Changes are JSON values, as config.json keeps them: a number for a scalar
 field, a list for a vector, a list of rows for a matrix (imm_transition,
-(2, 2), row = from), and a static field's own value (obs_mode, a str).
+(M, M), row = from), and a static field's own value (obs_mode, a str; imm_models, a list).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def scenario(name: str) -> EnvParams:
 
 def with_changes(params: EnvParams, changes: Mapping[str, Any]) -> EnvParams:
     """``params`` with ``changes`` (field -> JSON value) applied; leaves become
-    float32 arrays (so a (2, 2) list of rows is a matrix). ValueError naming
+    float32 arrays (so an (M, M) list of rows is a matrix). ValueError naming
     any key that is not an EnvParams field. Not validated."""
     fields = field_defaults()
     unknown = sorted(set(changes) - set(fields))

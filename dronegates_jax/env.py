@@ -110,11 +110,6 @@ def _lateral_potential(state: EnvState, params: EnvParams) -> jax.Array:
     return -params.shaping_lateral * gap
 
 
-def _active_target_x(state: EnvState, params: EnvParams) -> jax.Array:
-    idx = jnp.minimum(state.gates_passed, params.num_gates - 1)
-    return jnp.where(state.gates_passed >= params.num_gates, params.end_x, params.gate_x[idx])
-
-
 def paper_horizon(state: EnvState, params: EnvParams) -> jax.Array:
     """Algorithm 2: t_to_gate = round(distance to the gate / average speed), in
     steps, capped at max_horizon. Average speed = path length / steps, or the
@@ -132,7 +127,7 @@ def reach_excess(k: jax.Array, centre: jax.Array, state: EnvState, params: EnvPa
     max over x, y, z of (distance on that axis / distance per step) - k.
     <= 0 where it can be there in time."""
     per_step = params.v_max * params.drone_speed_mult * params.dt  # (3,) m a step
-    dx = jnp.maximum(_active_target_x(state, params) - state.pos[0], 0.0)
+    dx = jnp.maximum(_target(state, params, true=False)[0] - state.pos[0], 0.0)
     lateral = jnp.max(jnp.abs(centre - state.pos[1:]) / per_step[1:], axis=-1)
     lateral = jnp.where(state.gates_passed >= params.num_gates, 0.0, lateral)  # the end: x only
     need = jnp.maximum(dx / per_step[0], lateral)

@@ -7,7 +7,7 @@ num_updates_per_batch, hidden, aim_gain, ...). A key both claim is written
 
 - EnvParams leaves (float32): one number for a scalar; ``a,b,c`` for a vector
   (the length EnvParams.validate accepts: gate_x may have any); a matrix's
-  numbers row by row (imm_transition, (2, 2): ``a,b,c,d`` is [[a, b], [c, d]]);
+  numbers row by row (imm_transition, (M, M) for M filter models: ``a,b,c,d`` is [[a, b], [c, d]]);
 - static fields and preset settings by their default's type: a str as it is,
   a bool as true/false (1/0, yes/no, on/off), an int a whole number, a float a
   finite number, a tuple ``a,b`` of its elements' type (hidden=64,64).
@@ -118,6 +118,13 @@ def _leaf(name: str, text: str, default: Any) -> Any:
         return numbers[0]
     if len(shape) == 1:
         return numbers  # its length: EnvParams.validate says which lengths a field takes
+    if len(shape) == 2 and shape[0] == shape[1]:  # imm_transition: (M, M) for however many models
+        n = math.isqrt(len(numbers))
+        if n * n != len(numbers):
+            raise SettingError(f"--set {name} takes a square matrix row by row, M x M numbers for M filter "
+                               f"models (e.g. {name}={','.join(f'{x:g}' for x in np.ravel(default))}), "
+                               f"got {len(numbers)}")
+        return np.reshape(numbers, (n, n)).tolist()
     size = math.prod(shape)
     if len(numbers) != size:
         raise SettingError(f"--set {name} takes {size} numbers, its {shape} matrix row by row "

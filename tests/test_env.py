@@ -177,8 +177,8 @@ def test_observation_modes_differ_only_in_the_prediction():
             obs, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
         outs[mode] = np.asarray(obs)
     # the prediction, the crossing point, the crossing time (it depends on the
-    # prediction: env.intercept) and the shortfall
-    pred_slots = np.r_[10:16, 18]
+    # prediction: env.intercept), the shortfall and the pace
+    pred_slots = np.r_[10:16, 18, 19]
     others = np.setdiff1d(np.arange(dg.OBS_SIZE), pred_slots)
     for mode in dg.OBS_MODES:
         np.testing.assert_allclose(outs[mode][others], outs["imm"][others], atol=1e-6)

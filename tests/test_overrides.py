@@ -30,6 +30,14 @@ def test_values_are_typed_by_the_field():
     assert p.num_gates == 2 and p.obs_mode == "cv" and float(p.meas_dropout) == 0.5
 
 
+def test_a_third_filter_model_takes_its_three_by_three_transition():
+    s = parse_sets(["imm_models=cv,ca,harmonic", "imm_q=1e-8,1e-5,3e-6", "imm_rates=0,0.2,0.3",
+                    "imm_transition=0.9,0.05,0.05,0.1,0.8,0.1,0.1,0.1,0.8"])
+    p = build_course("paper", s.env)
+    assert p.imm_models == ("cv", "ca", "harmonic") and p.imm_transition.shape == (3, 3)
+    np.testing.assert_array_equal(p.imm_transition[1], np.float32([0.1, 0.8, 0.1]))
+
+
 def test_every_envparams_field_is_a_key():
     """Keys come from dataclasses.fields(EnvParams): each field, given its own
     default as --set writes it, parses and rebuilds the same course."""
@@ -51,7 +59,7 @@ def test_every_envparams_field_is_a_key():
     ("gate_radius=wide", "'wide' is not a number"),
     ("gate_radius=nan", "not a finite number"),
     ("gate_radius=0.4,0.5", "takes one number, got 2"),
-    ("imm_transition=0.9,0.1,0.2", "takes 4 numbers, its (2, 2) matrix row by row"),
+    ("imm_transition=0.9,0.1,0.2", "takes a square matrix row by row"),
     ("num_updates_per_batch=2.5", "takes a whole number"),
     ("normalize_observations=maybe", "takes true or false"),
     ("hidden=64,x", "'x' is not a number"),
