@@ -321,6 +321,9 @@ def step(state: IMMState, z: jax.Array, cfg: IMMConfig, has_measurement: jax.Arr
         ll.append(lik)
     log_mu = log_cbar + jnp.stack(ll)
     log_mu = log_mu - jax.nn.logsumexp(log_mu)
+    # normalised too: rows of a transition matrix given to 4 digits sum to
+    # 1 +- 1e-4, which would compound over a run of missing measurements
+    log_cbar = log_cbar - jax.nn.logsumexp(log_cbar)
     return IMMState(means=jnp.stack(means), covs=jnp.stack(covs),
                     mode_probs=jnp.exp(jnp.where(has, log_mu, log_cbar)))
 

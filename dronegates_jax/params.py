@@ -49,10 +49,12 @@ def _coerce(value: Any) -> Any:
     """Python numbers/sequences -> float32 NumPy (strips weak types, so that
     ``params.replace(drone_speed_mult=2)`` and ``=2.5`` hit the same trace).
     Arrays, tracers and anything else (jax's unflatten sentinels) pass through."""
-    if isinstance(value, (bool, int, float)) or (
-        isinstance(value, (list, tuple)) and all(isinstance(v, (int, float)) for v in value)
-    ):
+    if isinstance(value, (bool, int, float)):
         return np.asarray(value, np.float32)
+    if isinstance(value, (list, tuple)):  # a vector, or a matrix as rows (imm_transition)
+        arr = np.asarray(value)
+        if arr.dtype.kind in "biuf":
+            return arr.astype(np.float32)
     return value
 
 

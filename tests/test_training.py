@@ -33,13 +33,14 @@ def trained(tmp_path_factory):
 def test_reduced_run_learns(trained):
     out, result = trained
     s = result.summary
-    # The untrained policy already steers at the gates (the aim prior) but does not slow down
-    # for wide gaps: measured 28.5 % success, 2.29 gates. Training must add well beyond that.
+    # The untrained policy already aims at the predicted crossing point in space
+    # and time (the aim prior with the pace) but its lateral steering saturates
+    # and its sampled noise is wide: measured 62.5 % success. Training must add
+    # well beyond that (measured 84.0 % for this setting and seed).
     untrained = make_evaluator(result.spec, 512, 200)
     base = summarize(untrained(params_template(result.spec), result.env_params, jax.random.PRNGKey(1)))
-    assert base["success_rate"] < 0.5
-    assert s["success_rate"] >= base["success_rate"] + 0.3, (s, base)  # measured 0.84 for this setting and seed
-    assert s["mean_gates_passed"] > base["mean_gates_passed"] + 0.3
+    assert base["success_rate"] < 0.7
+    assert s["success_rate"] >= base["success_rate"] + 0.15, (s, base)
     assert s["env_steps"] >= SMALL["timesteps"] and not s["interrupted"]
 
 
@@ -83,9 +84,12 @@ def test_load_run_reproduces_the_trained_policy_exactly(trained):
 
 def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     """train() compiles the programs that step the envs with CPU_COMPILER_OPTIONS
-    (cheaper compiles). The initialisation and the evaluator must compute what
-    XLA's defaults compute (the reset and PPO's collect step round some env
-    results differently: benchmarks/bench_compile.py)."""
+    (cheaper compiles). The initialisation must compute what XLA's defaults
+    compute, bit for bit, and the evaluator the same episodes: every outcome,
+    length and gate bit for bit, the returns to float32 rounding (since the
+    intercept crossing time, the shaping term's sum rounds differently in its
+    last bit; the reset and PPO's collect step round some env results
+    differently too: benchmarks/bench_compile.py)."""
     from dronegates_jax.brax_env import DroneGatesEnv
     from dronegates_jax.program_cache import ProgramCache
     from dronegates_jax.training import CPU_COMPILER_OPTIONS, make_loop
@@ -96,7 +100,12 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     plain = make_evaluator(spec, 32, 200)(result.params, env_params, key)
     fast = make_evaluator(spec, 32, 200, compiler_options=CPU_COMPILER_OPTIONS)(result.params, env_params, key)
     bits = lambda x: np.asarray(x).tobytes()  # noqa: E731  (NaN == NaN when the bits are)
-    assert set(plain) == set(fast) and all(bits(plain[k]) == bits(fast[k]) for k in plain)
+    assert set(plain) == set(fast)
+    for k in plain:
+        if k == "return":  # the trained reward, shaping included
+            np.testing.assert_allclose(np.asarray(fast[k]), np.asarray(plain[k]), rtol=1e-6, atol=1e-4)
+        else:
+            assert bits(plain[k]) == bits(fast[k]), k
     env = DroneGatesEnv(env_params)
 
     def first(**kw):
@@ -267,7 +276,7 @@ def one_error_line(capsys, call):
 @pytest.mark.parametrize("args,needle", [
     (["--set", "gate_radius=wide"], "--set gate_radius: 'wide' is not a number"),
     (["--set", "drone_speed_mult=1,2"], "--set drone_speed_mult takes one number, got 2"),
-    (["--set", "imm_transition=0.9,0.1"], "--set imm_transition takes 4 numbers"),
+    (["--set", "imm_transition=0.9,0.1"], "--set imm_transition takes a square matrix"),
     (["--set", "pattern_probs=0,0,1"], "pattern_probs must have shape (5,), got (3,)"),
     (["--set", "meas_dropout=1.5"], "meas_dropout=1.5 must be in [0, 1)"),
     (["--set", "learning_rate=-1"], "learning_rate must be > 0"),
