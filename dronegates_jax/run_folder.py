@@ -113,7 +113,11 @@ def env_params_from_json(d: dict[str, Any]) -> EnvParams:
     unknown = set(d) - names
     if unknown:
         raise RunError(f"config.json has unknown env parameters {sorted(unknown)}; it comes from another version")
-    kw = {k: (v if k == "obs_mode" else np.asarray(v, np.float32)) for k, v in d.items()}
+    # static fields (not pytree leaves: obs_mode, horizon_mode, imm_models) as
+    # their defaults' types, every leaf as float32
+    static = {f.name: f.default for f in dataclasses.fields(EnvParams) if not f.metadata.get("pytree_node", True)}
+    kw = {k: (np.asarray(v, np.float32) if k not in static else tuple(v) if isinstance(static[k], tuple) else v)
+          for k, v in d.items()}
     return EnvParams(**kw)
 
 
