@@ -8,6 +8,11 @@
 Writes runs/<name>/ (config.json, policy.msgpack, snapshots/, metrics.csv,
 summary.json, training_curve.png) and prints progress and a summary.
 Ctrl-C stops cleanly; the last epoch's checkpoint stays loadable.
+
+Several processes (JAX's distributed runtime; one terminal, host or task each):
+    python train.py --coordinator 127.0.0.1:12345 --num-processes 2 --process-id 0
+    python train.py --coordinator 127.0.0.1:12345 --num-processes 2 --process-id 1
+split the envs over every process's devices; process 0 writes the run folder.
 """
 
 from __future__ import annotations
@@ -17,8 +22,9 @@ import sys
 import time
 from pathlib import Path
 
+from dronegates_jax import distributed
 from dronegates_jax.cli import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
-                                writable_dir)
+                                unwritable)
 from dronegates_jax.presets import PRESETS
 
 OBS_MODES = ("imm", "cv", "none", "oracle")
@@ -47,6 +53,7 @@ def parse(argv):
     ap.add_argument("--tensorboard", action="store_true", help="also write TensorBoard scalars to <run>/tensorboard/")
     ap.add_argument("--cache", default=None, help="persistent compilation cache folder, or 'off' "
                     "(default $DRONEGATES_JAX_CACHE or ~/.cache/dronegates_jax/xla)")
+    distributed.add_flags(ap)
     return ap.parse_args(argv)
 
 
@@ -63,72 +70,96 @@ def main(argv=None) -> int:
     for name in SPEED_FLAGS:
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    launch = distributed.check_flags(args)
     if args.resume:
-        out = Path(args.resume)
-        if args.out and Path(args.out) != out:
+        if args.out and Path(args.out) != Path(args.resume):
             fail("--resume continues the run in its own folder; drop --out")
         given = [flag for flag, value in (("--set", args.set), ("--scenario", args.scenario),
                                           *((f"--{n.replace('_', '-')}", getattr(args, n)) for n in SPEED_FLAGS))
                  if value]
         if given:
             fail(f"--resume keeps the run's own course and settings; drop {', '.join(given)}")
-        if not (out / "config.json").is_file():
-            fail(f"--resume {out}: not a run folder (no config.json)")
-    else:
-        out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
-        if out.exists() and any(out.iterdir()):
-            fail(f"--out {out} already holds files; choose a new folder, or --resume it")
-    writable_dir(out)
+    if launch is None:  # one process: the folder is checked before JAX starts
+        out = run_folder(args)
     devices = args.devices
-    if args.resume:  # the run's own device count (a resume keeps every setting of the run)
+    if args.resume and (Path(args.resume) / "config.json").is_file():
+        # the run's own device count (a resume keeps every setting of the run)
         from dronegates_jax.io import read_json
 
         try:
-            devices = int(read_json(out / "config.json")["train"]["devices"])
+            devices = int(read_json(Path(args.resume) / "config.json")["train"]["devices"])
         except (ValueError, KeyError, TypeError):
             pass  # resume_point reports an unusable config below
     prepare_jax_env(devices=devices)
     changes = None if args.resume else overrides(args)  # before the trainer's imports: a bad --set fails fast
+    procs = distributed.start(launch)
+    if procs.several:
+        distributed.agree_on_settings({k: v for k, v in vars(args).items() if k not in LOCAL_FLAGS})
+        problem, out = None, None
+        if procs.writer:  # process 0 alone writes the run folder
+            out, problem = run_folder(args, check=False)
+        distributed.agree(problem)
+        out = Path(distributed.broadcast_json(str(out) if procs.writer else None))
 
     import dataclasses
 
-    from dronegates_jax.training import ConfigError, RunError, TrainConfig, resume_point, train
+    from dronegates_jax.training import ConfigError, RunError, TrainConfig, resume_point
+    from dronegates_jax.resume import shared_resume_point
 
     resume = None
     if args.resume:
-        try:
-            config, resume = resume_point(out)
-        except RunError as err:
-            fail(str(err))
+        point, problem = None, None
+        if procs.writer:
+            try:
+                point = resume_point(out)
+            except RunError as err:
+                problem = str(err)
+        distributed.agree(problem)
+        config, resume = shared_resume_point(out, point)
+        if config.processes != procs.count:
+            distributed.agree(f"--resume {out}: the run trained as {config.processes} process(es) and resumes only "
+                              f"as {config.processes} (--num-processes {config.processes}), not {procs.count}")
         remaining = max(int(resume.config.get("planned_env_steps", 0)) - resume.env_steps, 0)
         more = args.timesteps or remaining
         if more < 1:
-            fail(f"--resume {out}: the run already finished its {resume.env_steps:,} steps; "
-                 "pass --timesteps N to train N more")
+            distributed.agree(f"--resume {out}: the run already finished its {resume.env_steps:,} steps; "
+                              "pass --timesteps N to train N more")
         # the seed stays: the trainer state carries the key the run would have used next
         config = dataclasses.replace(config, timesteps=more, tensorboard=args.tensorboard or config.tensorboard)
-        print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
+        if procs.writer:
+            print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
     else:
         config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or 300_000, seed=args.seed,
                              obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
                              num_epochs=args.epochs, eval_episodes=args.episodes, tensorboard=args.tensorboard,
-                             scenario=args.scenario or "paper", overrides=changes)
+                             scenario=args.scenario or "paper", overrides=changes, processes=procs.count)
     try:
         config.resolved()
     except ConfigError as err:
-        fail(str(err))
+        distributed.agree(str(err))
     from dronegates_jax.overrides import format_setting
 
+    from dronegates_jax.training import train
+
     changed = {**config.overrides.get("env", {}), **{k: v for k, v in config.overrides.items() if k != "env"}}
-    print(f"training {config.timesteps:,} steps, {config.num_envs} envs, preset {config.preset}, "
-          f"scenario {config.scenario}, obs {config.obs_mode}, seed {config.seed}"
-          + "".join(f", {k}={format_setting(v)}" for k, v in changed.items()) + f" -> {out}", flush=True)
-    bar = progress_printer("train")
+    if procs.writer:
+        print(f"training {config.timesteps:,} steps, {config.num_envs} envs, preset {config.preset}, "
+              f"scenario {config.scenario}, obs {config.obs_mode}, seed {config.seed}"
+              + "".join(f", {k}={format_setting(v)}" for k, v in changed.items())
+              + (f", {procs.count} processes" if procs.several else "") + f" -> {out}", flush=True)
+    else:
+        print(f"process {procs.index} of {procs.count}: stepping {config.num_envs // procs.count} of the "
+              f"{config.num_envs} envs; process 0 writes {out}", flush=True)
+    bar = progress_printer("train") if procs.writer else None
     try:
         summary = train(config, out, progress=bar, compile_cache=args.cache, resume=resume).summary
     except (ConfigError, RunError) as err:
-        fail(str(err))
+        distributed.fail_alone(str(err))
     except KeyboardInterrupt:
+        if not procs.writer:
+            print(f"\ninterrupted: process {procs.index} stopped; process 0 keeps the last checkpoint in {out}",
+                  file=sys.stderr)
+            return 130
         bar.close()
         if (Path(out) / "policy.msgpack").exists():
             print(f"\ninterrupted: the last checkpoint in {out} is loadable (python eval.py --run {out})",
@@ -136,6 +167,10 @@ def main(argv=None) -> int:
         else:
             print(f"\ninterrupted before the first checkpoint: {out} holds no policy yet", file=sys.stderr)
         return 130
+    if not procs.writer:
+        print(f"process {procs.index} of {procs.count}: done, {summary['env_steps']:,} steps in "
+              f"{summary['train_seconds']:.1f} s; process 0 evaluates and writes {out}/")
+        return 0
     bar.close()
     print(f"success {100 * summary['success_rate']:.1f} % over {summary['episodes']} fresh episodes, "
           f"reward/action {summary['reward_per_action']:.2f}, mean length {summary['mean_episode_length']:.1f} "
@@ -146,6 +181,26 @@ def main(argv=None) -> int:
 
 
 SPEED_FLAGS = ("drone_speed_mult", "gate_speed_mult")  # shorthand for --set of the same name
+LOCAL_FLAGS = ("process_id", "connect_timeout", "cache", "out")  # may differ between processes
+
+
+def run_folder(args, check: bool = True):
+    """The run folder (--resume's, --out or runs/<timestamp>); with ``check``
+    it fails (one line) when it cannot be used, else returns (folder, what is
+    wrong with it or None)."""
+    if args.resume:
+        out = Path(args.resume)
+        problem = None if (out / "config.json").is_file() else f"--resume {out}: not a run folder (no config.json)"
+    else:
+        out = Path(args.out) if args.out else Path("runs") / time.strftime("%Y%m%d-%H%M%S")
+        problem = (f"--out {out} already holds files; choose a new folder, or --resume it"
+                   if out.exists() and any(out.iterdir()) else None)
+    problem = problem or unwritable(out)
+    if not check:
+        return out, problem
+    if problem:
+        fail(problem)
+    return out
 
 
 def course_help() -> str:
@@ -172,6 +227,6 @@ def overrides(args) -> dict:
 
 
 if __name__ == "__main__":
-    code = main()
+    code = distributed.run_main(main)
     skip_final_collection()
     sys.exit(code)

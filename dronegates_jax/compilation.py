@@ -80,7 +80,12 @@ class CompileSetup:
 
 
 def compile_setup(path: str | Path | None = None) -> CompileSetup:
-    """Turns the caches on (``path`` as in enable_compile_cache) and starts the compile timer."""
+    """Turns the caches on (``path`` as in enable_compile_cache) and starts the
+    compile timer. With several processes (jax.distributed) the program cache
+    keeps its programs in memory only: each process would store and prune its
+    own files in one directory (JAX's persistent cache, written by process 0
+    alone, still serves them)."""
     cache = enable_compile_cache(path)
-    return CompileSetup(cache=cache, programs=ProgramCache(cache / PROGRAM_DIR if cache else None),
+    on_disk = cache is not None and jax.process_count() == 1
+    return CompileSetup(cache=cache, programs=ProgramCache(cache / PROGRAM_DIR if on_disk else None),
                         options=compiler_options(), timer=CompileTimer())

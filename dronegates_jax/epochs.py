@@ -26,9 +26,11 @@ class _Stopped(Exception):
 class EpochPipeline:
     """Runs a PPOLoop's epochs and checkpoints each through ``checkpoints``,
     its probe being ``probe`` (make_evaluator's) on ``env_params`` with ``probe_key``;
-    ``t_start`` (time.perf_counter()) is when the run began."""
+    ``t_start`` (time.perf_counter()) is when the run began. With several
+    processes only process 0 checkpoints: the others pass None for both (every
+    process still joins the gather of each epoch's state, a collective)."""
 
-    def __init__(self, loop, checkpoints: Checkpoints, probe, env_params: EnvParams, probe_key: jax.Array,
+    def __init__(self, loop, checkpoints: Checkpoints | None, probe, env_params: EnvParams, probe_key: jax.Array,
                  t_start: float):
         self.loop, self.checkpoints, self.probe = loop, checkpoints, probe
         self.env_params, self.probe_key, self.t_start = env_params, probe_key, t_start
@@ -44,7 +46,7 @@ class EpochPipeline:
             from dronegates_jax import plots  # noqa: F401  (imported while the first epoch runs)
 
             for k in range(epochs):
-                host_state = jax.device_get(loop_state)  # waits for epoch k
+                host_state = self.loop.host_state(loop_state)  # waits for epoch k
                 self.pending.append((host_state, time.perf_counter() - self.t_start))
                 if k + 1 < epochs:
                     loop_state, _ = self.loop.epoch(loop_state)
@@ -63,6 +65,9 @@ class EpochPipeline:
         XLA's compile of the epoch's first program (tracing is Python on one
         core, the compile leaves part of the second), then compiles it once
         the epoch's programs are compiled, while the first epochs run."""
+        if self.probe is None:  # nothing to prepare beside the epoch's programs
+            loop_state, _ = self.loop.epoch(loop_state)
+            return loop_state
         first_params = jax.tree.map(np.array, self.loop.params(loop_state))  # copies, not views of donated buffers
         epoch_compiled, stopped = threading.Event(), []
 
@@ -89,6 +94,9 @@ class EpochPipeline:
     def write_pending(self, wait: bool) -> None:
         """The pending epochs' checkpoints, in order, once the evaluator is
         ready (``wait``: waiting for it)."""
+        if self.checkpoints is None:
+            self.pending.clear()
+            return
         if self.pending and (wait or self.probe.ready):
             self.writing = True
             results = [self.probe(self.loop.params(h), self.env_params, self.probe_key)

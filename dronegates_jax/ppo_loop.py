@@ -13,10 +13,13 @@ gives Brax's parameters (tests/test_ppo_loop.py checks this against
 exactly as if it had never stopped.
 
 Shapes: ``D`` local devices, ``N`` envs in all (``N / D`` per device; with
-several processes, as in ppo.train, ``N / (D * processes)`` per device — the
-multi-process path follows Brax's but has not been run across hosts here).
-``LoopState.training`` and ``LoopState.env_state`` carry a leading device axis
-``D``; ``LoopState.key`` is the host-side key of the next epoch.
+``P`` processes (jax.distributed), as in ppo.train, ``N / (D * P)`` per device:
+each process steps ``N / P`` envs from keys folded with its index, and the
+pmap's ``pmean`` of the gradients and ``psum`` of the normaliser span every
+process's devices). ``LoopState.training`` and ``LoopState.env_state`` carry a
+leading device axis ``D``; ``LoopState.key`` is the host-side key of the next
+epoch. A trainer state on disk (``to_bytes``) holds every process's envs and
+key (``host_state`` gathers them): (P * D, ...) and, with several processes, (P, 2).
 """
 
 from __future__ import annotations
@@ -152,9 +155,11 @@ class PPOLoop:
                  programs: ProgramCache | None = None, description: dict[str, Any] | None = None,
                  compiler_options: dict[str, Any] | None = None):
         s = settings
-        if (s.batch_size * s.num_minibatches) % num_envs or num_envs % devices:
+        self.processes, self.process_index = jax.process_count(), jax.process_index()
+        if (s.batch_size * s.num_minibatches) % num_envs or num_envs % (devices * self.processes):
             raise ValueError(f"{num_envs} envs do not split into {s.num_minibatches} minibatches of "
-                             f"{s.batch_size} on {devices} devices")
+                             f"{s.batch_size} on {devices} devices" +
+                             (f" of each of {self.processes} processes" if self.processes > 1 else ""))
         if s.learning_rate_schedule == "linear" and not anneal_env_steps:
             raise ValueError("a linear learning-rate schedule needs anneal_env_steps (the run's planned env steps)")
         self.env, self.settings, self.num_envs, self.devices = env, s, num_envs, devices
@@ -176,7 +181,8 @@ class PPOLoop:
             discounting=s.discounting, reward_scaling=s.reward_scaling, gae_lambda=s.gae_lambda,
             clipping_epsilon=s.clipping_epsilon, normalize_advantage=s.normalize_advantage,
             vf_coefficient=s.vf_loss_coefficient)
-        self._loss_and_grad = gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
+        self._loss_and_grad = (gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
+                               if self.processes == 1 else _loss_and_flat_pgrad(loss_fn))
         self._reset = jax.pmap(env.reset, axis_name=AXIS)
         # One identity pass through pmap lays every leaf out on the devices as
         # collect's and learn's own outputs are (device_put_replicated's layout
@@ -189,8 +195,15 @@ class PPOLoop:
         # for learn, so the learning step keeps XLA's fastest code.
         self._collect = jax.pmap(self._collect_step, axis_name=AXIS, donate_argnums=(1,))
         self._learn = jax.pmap(self._learn_step, axis_name=AXIS, donate_argnums=(0,))
-        self._mean = jax.jit(_mean_metrics)
+        # pmapped, not jitted: with several processes a jit cannot take pmap's outputs (jax 0.9.2)
+        self._mean = jax.pmap(_mean_metrics, axis_name=AXIS)
         self._first = jax.jit(self._first_keys_and_params)
+        if self.processes > 1:
+            # Compiled ahead of time, a pmap over several processes wants the
+            # global shapes and the stored executable every process's devices:
+            # dispatched as a plain pmap instead (JAX's persistent cache still
+            # serves it; process 0 writes its entries), under XLA's defaults.
+            programs = compiler_options = None
         if programs is None and compiler_options is not None:
             programs, description = ProgramCache(None), description or {}
         if programs is not None:
@@ -259,9 +272,25 @@ class PPOLoop:
     def env_steps(state: LoopState) -> int:
         return int(_unreplicate(state.training).env_steps.to_numpy())
 
+    def host_state(self, state: LoopState) -> LoopState:
+        """``state`` copied to the host, as ``to_bytes`` and the checkpoints
+        take it: with several processes (a collective: every process calls it)
+        the envs of every process along the device axis (P * D, ...) and every
+        process's key (P, 2); the training state is this process's (the same
+        on every process: the gradients are averaged across all of them)."""
+        host = jax.device_get(state)
+        if self.processes == 1:
+            return host
+        from dronegates_jax.distributed import gather_trees
+
+        every = gather_trees((host.env_state, host.key))
+        env_state = jax.tree.map(lambda *parts: np.concatenate(parts), *[e for e, _ in every])
+        return host.replace(env_state=env_state, key=np.stack([k for _, k in every]))
+
     def to_bytes(self, state: LoopState) -> bytes:
         """The whole LoopState as flax msgpack (no pickle): one copy of the
-        training state, the env states with their device axis, the key."""
+        training state, the env states with their device axis, the key. With
+        several processes ``state`` is ``host_state``'s (every process's envs and keys)."""
         host = {"training": _unreplicate(state.training), "env_state": state.env_state, "key": state.key}
         return serialization.msgpack_serialize(serialization.to_state_dict(jax.device_get(host)))
 
@@ -276,6 +305,9 @@ class PPOLoop:
         if not isinstance(raw, dict) or set(raw) != {"training", "env_state", "key"}:
             raise ValueError("not a trainer state (expected training, env_state and key)")
         like = {"training": _unreplicate(template.training), "env_state": template.env_state, "key": template.key}
+        if self.processes > 1:  # every process's envs and keys, as host_state holds them
+            like = {**jax.device_get(like), "key": np.stack([np.asarray(template.key)] * self.processes)}
+            like["env_state"] = jax.tree.map(lambda x: np.concatenate([x] * self.processes), like["env_state"])
         try:
             host = serialization.from_state_dict(jax.device_get(like), raw)
         except (ValueError, KeyError, TypeError, AttributeError) as err:
@@ -284,9 +316,12 @@ class PPOLoop:
             if np.shape(a) != np.shape(b) or np.asarray(a).dtype != np.asarray(b).dtype:
                 raise ValueError(f"the trainer state's {jax.tree_util.keystr(path)} has shape {np.shape(a)}, "
                                  f"this run needs {np.shape(b)}; it comes from different settings")
-        env_state = self._reshard(host["env_state"])
-        return LoopState(training=self._replicate(host["training"]), env_state=env_state,
-                         key=jnp.asarray(host["key"]))
+        env_state, key = host["env_state"], host["key"]
+        if self.processes > 1:  # this process's share
+            mine = slice(self.process_index * self.devices, (self.process_index + 1) * self.devices)
+            env_state, key = jax.tree.map(lambda x: x[mine], env_state), key[self.process_index]
+        return LoopState(training=self._replicate(host["training"]), env_state=self._reshard(env_state),
+                         key=jnp.asarray(key))
 
     # -- one epoch ----------------------------------------------------------------------
 
@@ -375,8 +410,27 @@ class PPOLoop:
         return (opt_state, optax.apply_updates(params, updates), key), metrics
 
 
+def _loss_and_flat_pgrad(loss_fn: Callable):
+    """Brax's ``loss_and_pgrad`` with the gradients averaged across the pmap
+    axis as one vector: one all-reduce per minibatch instead of one per
+    parameter array. Across processes (gloo on CPU) each all-reduce costs
+    milliseconds whatever its size: measured 1.7 s against 0.16 s a training
+    step of PPO's 40 minibatches at 64 envs, 2 processes on 2 cores. The same
+    averages (the elements are summed alike), only packed together."""
+    from jax.flatten_util import ravel_pytree
+
+    value_and_grad = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def loss_and_grad(*args, **kwargs):
+        value, grad = value_and_grad(*args, **kwargs)
+        flat, unravel = ravel_pytree(grad)
+        return value, unravel(jax.lax.pmean(flat, axis_name=AXIS))
+
+    return loss_and_grad
+
+
 def _mean_metrics(metrics: list[dict[str, jax.Array]]) -> dict[str, jax.Array]:
-    """The mean over training steps of each step's (D,) metrics."""
+    """The mean over training steps of each step's metrics (per device, under pmap)."""
     return jax.tree.map(lambda *steps: jnp.mean(jnp.stack(steps), axis=0), *metrics)
 
 

@@ -14,7 +14,8 @@ from flax import serialization
 
 from dronegates_jax.io import read_float_csv
 from dronegates_jax.params import EnvParams
-from dronegates_jax.run_folder import CONFIG_FILE, METRICS_FILE, TRAINER_FILE, RunError, load_run
+from dronegates_jax.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SUMMARY_FILE, TRAINER_FILE, RunError,
+                                       load_run)
 from dronegates_jax.train_config import TrainConfig
 
 
@@ -69,3 +70,28 @@ def _trainer_env_steps(data: bytes, where: Path) -> int:
     except Exception as err:  # msgpack raises several types for bad bytes
         raise RunError(f"{where} is not a readable trainer state ({type(err).__name__}); "
                        "delete it to resume from policy.msgpack alone") from None
+
+
+def shared_resume_point(path: str | Path, point: tuple[TrainConfig, Resume] | None) -> tuple[TrainConfig, Resume]:
+    """``resume_point`` on every process of several (a collective): process 0
+    passes its own ``point`` (of ``path``) and sends the files it read to the
+    others, which read the same from a private copy (None for them), so no
+    other host needs a copy of the run folder."""
+    import tempfile
+
+    import msgpack
+
+    from dronegates_jax.distributed import broadcast_bytes, processes
+
+    if not processes().several:
+        return point
+    if processes().writer:
+        names = (CONFIG_FILE, POLICY_FILE, TRAINER_FILE, METRICS_FILE, SUMMARY_FILE)
+        files = {n: (Path(path) / n).read_bytes() for n in names if (Path(path) / n).is_file()}
+        broadcast_bytes(msgpack.packb(files))
+        return point
+    files = msgpack.unpackb(broadcast_bytes(None))
+    with tempfile.TemporaryDirectory(prefix="dronegates-resume-") as copy:
+        for name, data in files.items():
+            (Path(copy) / name).write_bytes(data)
+        return resume_point(copy)

@@ -24,7 +24,8 @@ class ConfigError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """What a run is asked for: ``timesteps`` env steps over ``num_envs``
-    parallel envs on ``devices`` local devices, the preset by name (PRESETS)
+    parallel envs on ``devices`` local devices of each of ``processes``
+    processes (jax.distributed; the envs are split over all of their devices), the preset by name (PRESETS)
     with ``overrides`` of its settings (``overrides["env"]``: EnvParams fields,
     merged into the preset's), the course (``scenario``, a name in
     dg.SCENARIOS; the order the course is built in: course.py), the
@@ -43,6 +44,7 @@ class TrainConfig:
     overrides: dict = dataclasses.field(default_factory=dict)  # preset fields to replace (env: merged)
     tensorboard: bool = False  # also write TensorBoard scalars to <run>/tensorboard/
     scenario: str = "paper"  # the course before the preset's and the overrides' env fields
+    processes: int = 1  # jax.process_count() of the run (a resume needs the same)
 
     def resolved(self) -> dict[str, Any]:
         """The preset's settings with the batch geometry worked out for num_envs,
@@ -59,8 +61,13 @@ class TrainConfig:
             raise ConfigError(f"--timesteps must be a positive integer, got {self.timesteps}")
         if self.devices < 1:
             raise ConfigError(f"--devices must be a positive integer, got {self.devices}")
-        if self.num_envs % self.devices:
-            raise ConfigError(f"--num-envs {self.num_envs} must be a multiple of --devices {self.devices}")
+        if self.processes < 1:
+            raise ConfigError(f"--num-processes must be a positive integer, got {self.processes}")
+        devices = self.devices * self.processes  # every process's devices: the envs are split over all
+        where = (f"--devices {self.devices}" if self.processes == 1 else
+                 f"the {devices} devices ({self.processes} processes x {self.devices})")
+        if self.num_envs % devices:
+            raise ConfigError(f"--num-envs {self.num_envs} must be a multiple of {where}")
         if self.num_epochs < 1 or self.eval_episodes < 1 or self.snapshots < 0:
             raise ConfigError("num_epochs and eval_episodes must be >= 1 and snapshots >= 0")
         p = {k: v for k, v in PRESETS[self.preset].items()}
@@ -98,11 +105,11 @@ class TrainConfig:
             p["batch_size"] = n // mb
         if (p["batch_size"] * p["num_minibatches"]) % n:
             raise ConfigError(f"--num-envs {n} does not split into Brax's batches")
-        rows_per_device = (n // self.devices) * (p["batch_size"] * p["num_minibatches"] // n)
+        rows_per_device = (n // devices) * (p["batch_size"] * p["num_minibatches"] // n)
         if rows_per_device % p["num_minibatches"]:
-            raise ConfigError(f"--num-envs {n} on {self.devices} devices gives {n // self.devices} envs per device, "
+            raise ConfigError(f"--num-envs {n} on {devices} devices gives {n // devices} envs per device, "
                               f"which do not split into {p['num_minibatches']} minibatches; use a multiple of "
-                              f"{p['num_minibatches'] * self.devices}")
+                              f"{p['num_minibatches'] * devices}")
         try:
             PPOSettings.from_spec(p)  # the PPO settings check themselves
             check_network_spec(p)

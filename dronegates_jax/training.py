@@ -79,12 +79,19 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
 
     On KeyboardInterrupt the last epoch's checkpoint stays loadable,
     summary.json records the interruption, and the KeyboardInterrupt is
-    re-raised."""
+    re-raised.
+
+    With several processes (jax.distributed, ``config.processes`` of them)
+    every process calls it: each steps its share of the envs, the gradients
+    are averaged across all, and process 0 alone probes, evaluates and writes
+    ``out``; the others return a summary without the evaluation."""
     t_start = time.perf_counter()
     spec = config.resolved()
     _check_devices(config)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    writer = jax.process_index() == 0
+    if writer:
+        out.mkdir(parents=True, exist_ok=True)
     setup = compile_setup(compile_cache)
     env_params = resume.env_params if resume and resume.env_params is not None else config.env_params(spec)
     plan = plan_run(config, spec, resume)
@@ -94,14 +101,16 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
     # The loop's first state comes before anything is written, so a trainer
     # state that does not fit leaves the run folder as it was.
     loop_state, continuations = _first_state(loop, config, plan, resume, out)
-    _write_config(out, config, spec, env_params, plan, continuations, setup.cache)
-    checkpoints = Checkpoints(out, loop, plan.start, plan.total, list(resume.rows) if resume else [],
-                              config.snapshots, config.tensorboard, progress)
-    # Progress comes from fresh evaluation episodes at every epoch boundary
-    # (not from Brax's per-step training-metrics callback: a host callback
-    # makes the training program uncacheable and syncs the host every step).
-    probe = make_evaluator(spec, PROBE_EPISODES, int(env_params.max_steps), setup.programs, env_params,
-                           setup.options)
+    checkpoints = probe = None
+    if writer:
+        _write_config(out, config, spec, env_params, plan, continuations, setup.cache)
+        checkpoints = Checkpoints(out, loop, plan.start, plan.total, list(resume.rows) if resume else [],
+                                  config.snapshots, config.tensorboard, progress)
+        # Progress comes from fresh evaluation episodes at every epoch boundary
+        # (not from Brax's per-step training-metrics callback: a host callback
+        # makes the training program uncacheable and syncs the host every step).
+        probe = make_evaluator(spec, PROBE_EPISODES, int(env_params.max_steps), setup.programs, env_params,
+                               setup.options)
     pipeline = EpochPipeline(loop, checkpoints, probe, env_params, jax.random.PRNGKey(20_000 + config.seed), t_start)
     params, interrupted = pipeline.run(loop_state, plan.epochs)
     summary = _finish(out, config, plan, setup, probe, env_params, checkpoints, continuations, params, interrupted,
@@ -110,6 +119,9 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
 
 
 def _check_devices(config: TrainConfig) -> None:
+    if config.processes != jax.process_count():
+        raise ConfigError(f"the run is set for {config.processes} process(es) but runs as {jax.process_count()}; "
+                          f"start {config.processes} (--num-processes {config.processes})")
     if config.devices > jax.local_device_count():
         raise ConfigError(f"--devices {config.devices} asks for more devices than the {jax.local_device_count()} "
                           "available; use at most that many")
@@ -148,14 +160,22 @@ def _write_config(out: Path, config: TrainConfig, spec: dict[str, Any], env_para
 
 
 def _finish(out: Path, config: TrainConfig, plan: RunPlan, setup: CompileSetup, probe, env_params: EnvParams,
-            checkpoints: Checkpoints, continuations: list, params, interrupted: bool, t_start: float) -> dict:
+            checkpoints: Checkpoints | None, continuations: list, params, interrupted: bool, t_start: float) -> dict:
     """Writes metrics.csv, the training curve and summary.json (with the final
-    evaluation unless ``interrupted``, then re-raises KeyboardInterrupt)."""
+    evaluation unless ``interrupted``, then re-raises KeyboardInterrupt);
+    without ``checkpoints`` (a process but the first) writes nothing."""
     train_seconds = time.perf_counter() - t_start
+    if checkpoints is None:  # a process but the first: process 0 evaluates and writes the run folder
+        if interrupted:
+            raise KeyboardInterrupt
+        return {"interrupted": False, "env_steps": plan.total, "planned_env_steps": plan.total,
+                "train_seconds": round(train_seconds, 2), "process": jax.process_index(),
+                "processes": jax.process_count(), "wall_seconds": round(time.perf_counter() - t_start, 2)}
     checkpoints.close()
     summary: dict[str, Any] = {"interrupted": interrupted, "env_steps": checkpoints.last_step or plan.start,
                                "planned_env_steps": plan.total, "train_seconds": round(train_seconds, 2),
-                               "compile_seconds": round(setup.timer.seconds, 2), "continuations": continuations}
+                               "compile_seconds": round(setup.timer.seconds, 2), "continuations": continuations,
+                               "processes": jax.process_count()}
     if not interrupted:
         # Fresh episodes through the core env at the trained speeds, never seen
         # in training, in chunks of the probe's shape (one program), queued to
