@@ -9,6 +9,11 @@
     python eval.py --scenario intercept     # another named course (with the run's reward fields, obs mode)
 
 Spreads: over 8 equal batches of the episodes for one run, across runs for several.
+
+Several processes (JAX's distributed runtime) share a sweep's cells; process 0 writes the files:
+    python eval.py --sweep speed --coordinator 127.0.0.1:12345 --num-processes 2 --process-id 0
+    python eval.py --sweep speed --coordinator 127.0.0.1:12345 --num-processes 2 --process-id 1
+Every process reads the run folder(s): give them the same path (a shared or copied folder).
 """
 
 from __future__ import annotations
@@ -18,8 +23,9 @@ import sys
 import time
 from pathlib import Path
 
+from dronegates_jax import distributed
 from dronegates_jax.cli import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
-                                writable_dir)
+                                unwritable)
 
 SWEEPS = ("speed",)
 DEFAULT_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
@@ -42,6 +48,7 @@ def parse(argv):
     ap.add_argument("--devices", type=int, default=1,
                     help="local devices to shard the sweep over (CPU: exposes that many host devices)")
     add_course_flags(ap, trains=False, help_text=course_help)
+    distributed.add_flags(ap)
     return ap.parse_args(argv)
 
 
@@ -51,13 +58,27 @@ def course_help() -> str:
     return help_text(trains=False)
 
 
-def newest_run(runs_dir: Path) -> Path:
+def newest_run(runs_dir: Path) -> tuple[Path | None, str | None]:
+    """(the newest run under ``runs_dir``, None) or (None, why there is none)."""
     if not runs_dir.is_dir():
-        fail(f"no runs yet: {runs_dir}/ does not exist; train one with python train.py, or pass --run DIR")
+        return None, f"no runs yet: {runs_dir}/ does not exist; train one with python train.py, or pass --run DIR"
     runs = [p for p in runs_dir.iterdir() if (p / "config.json").is_file()]
     if not runs:
-        fail(f"no runs yet in {runs_dir}/; train one with python train.py, or pass --run DIR")
-    return max(runs, key=lambda p: (p / "config.json").stat().st_mtime)
+        return None, f"no runs yet in {runs_dir}/; train one with python train.py, or pass --run DIR"
+    return max(runs, key=lambda p: (p / "config.json").stat().st_mtime), None
+
+
+def folders(args) -> tuple[list[Path], Path | None, str | None]:
+    """(the run folders, the output folder, what is wrong: None when both can be used)."""
+    if args.run:
+        run_dirs = [Path(r) for r in args.run]
+    else:
+        newest, problem = newest_run(Path(args.runs_dir))
+        if problem:
+            return [], None, problem
+        run_dirs = [newest]
+    out = Path(args.out) if args.out else run_dirs[0]
+    return run_dirs, out, unwritable(out)
 
 
 def check_mults(name: str, values):
@@ -83,14 +104,28 @@ def main(argv=None) -> int:
     gate_mults = check_mults("gate-mults", args.gate_mults)
     if args.figures and (args.set or args.scenario):
         fail("--figures draws the run's own course at nominal speeds; drop --set and --scenario")
-    run_dirs = [Path(r) for r in args.run] if args.run else [newest_run(Path(args.runs_dir))]
-    out = writable_dir(Path(args.out) if args.out else run_dirs[0])
+    launch = distributed.check_flags(args)
+    if launch is None:  # one process: the folders are checked before JAX starts
+        run_dirs, out, problem = folders(args)
+        if problem:
+            fail(problem)
     prepare_jax_env(devices=args.devices)
+    procs = distributed.start(launch)
+    if procs.several:
+        distributed.agree_on_settings({k: v for k, v in vars(args).items()
+                                       if k not in ("process_id", "connect_timeout", "cache")})
+        problem = None
+        if procs.writer:  # process 0 picks the newest run and writes the outputs
+            run_dirs, out, problem = folders(args)
+        distributed.agree(problem)
+        shared = distributed.broadcast_json([[str(d) for d in run_dirs], str(out)] if procs.writer else None)
+        run_dirs, out = [Path(d) for d in shared[0]], Path(shared[1])
 
     import jax
 
     if args.devices > jax.local_device_count():
-        fail(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} available")
+        distributed.agree(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} "
+                          "available")
     devices = jax.local_devices()[:args.devices]
 
     from dronegates_jax.run_folder import RunError, load_run
@@ -98,12 +133,13 @@ def main(argv=None) -> int:
 
     enable_compile_cache(args.cache)
 
-    runs = []
+    runs, problem = [], None
     for d in run_dirs:
         try:
             runs.append(load_run(d))
-        except RunError as err:
-            fail(str(err))
+        except RunError as err:  # every process reads the runs: each says what it found
+            problem = problem or str(err)
+    distributed.agree(problem)
     change = course_change(args)
     courses = [course(run, args.scenario, change) for run in runs]
     from dronegates_jax import evaluation, plots
@@ -112,14 +148,19 @@ def main(argv=None) -> int:
     key = jax.random.PRNGKey(args.seed)
     t0 = time.perf_counter()
     if args.sweep == "speed":
-        bar = progress_printer("sweep")
+        bar = progress_printer("sweep" if not procs.several else f"sweep (process {procs.index})")
         per_run = []
         for i, run in enumerate(runs):
             def tick(done, total, i=i):
                 bar(_Tick(i * total + done, len(runs) * total, {}))
             per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
-                                                  args.episodes, progress=tick, devices=devices))
+                                                  args.episodes, progress=tick, devices=devices,
+                                                  across_processes=True))
         bar.close()
+        if not procs.writer:
+            print(f"process {procs.index} of {procs.count}: computed its share of the {len(per_run[0])} cells "
+                  f"in {time.perf_counter() - t0:.1f} s; process 0 writes {out}/sweep_speed.*")
+            return 0
         rows = combine_sweeps(per_run)
         csv_path, json_path = write_sweep(out, rows, runs, args, {"scenario": args.scenario, "set": change})
         png = plots.sweep_heatmap(rows, drone_mults, gate_mults, out / "sweep_speed.png")
@@ -131,6 +172,9 @@ def main(argv=None) -> int:
         print(msg + f"; best {100 * best['success_rate']:.1f} % at drone x{best['drone_speed_mult']:g}, "
               f"gate x{best['gate_speed_mult']:g}")
         print(f"wrote {csv_path}, {json_path}, {png}")
+    elif not procs.writer:
+        print(f"process {procs.index} of {procs.count}: only a sweep is shared; process 0 evaluates and writes "
+              f"{out}/")
     elif args.figures:
         from dronegates_jax import figures
 
@@ -239,6 +283,6 @@ def write_sweep(out: Path, rows, runs, args, course_record):
 
 
 if __name__ == "__main__":
-    code = main()
+    code = distributed.run_main(main)
     skip_final_collection()
     sys.exit(code)

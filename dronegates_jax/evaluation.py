@@ -181,7 +181,8 @@ def _cell_sharding(devices):
 
 def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, gate_mults,
                 num_episodes: int = 1024, batches: int = 8, chunk: int | None = None,
-                progress: Callable[[int, int], None] | None = None, devices=None) -> list[dict[str, float]]:
+                progress: Callable[[int, int], None] | None = None, devices=None,
+                across_processes: bool = False) -> list[dict[str, float]]:
     """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
 
     The grid is vmapped over EnvParams, ``chunk`` cells per call (default: one
@@ -189,8 +190,14 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     call the same shape, so the whole grid compiles once. With several local
     devices (``devices``, default all) each chunk's cells are sharded across
     them (jax.sharding; the vmapped program is partitioned along cells).
-    Returns one row per cell with drone_speed_mult, gate_speed_mult and the
-    metrics of ``summarize_batches``."""
+    With ``across_processes`` (jax.distributed; every process calls it) the
+    chunks are dealt out over the processes, chunk c to process c mod P, and
+    their per-episode results gathered: every process returns every row, the
+    same as one process gives (each cell has its own key, and its chunk the
+    same cells). Returns one row per cell with drone_speed_mult,
+    gate_speed_mult and the metrics of ``summarize_batches``."""
+    from dronegates_jax.distributed import gather_trees, processes
+
     params.validate()
     grid = speed_grid(params, drone_mults, gate_mults)
     cells = len(drone_mults) * len(gate_mults)
@@ -201,20 +208,30 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     fn = make_sweep_fn(policy, num_episodes, horizon)
     keys = jax.random.split(key, cells)
     place = _cell_sharding(devices)
-    rows = []
     padded = -(-cells // chunk) * chunk
     idx = np.minimum(np.arange(padded), cells - 1)  # pad the last chunk by repeating a cell
-    for start in range(0, padded, chunk):
-        sel = idx[start:start + chunk]
+    starts = list(range(0, padded, chunk))
+    share = processes() if across_processes else None
+    count, index = (share.count, share.index) if share else (1, 0)
+    # every process runs as many chunks (a collective gathers them), the last ones repeated
+    mine = range(index, -(-len(starts) // count) * count, count)
+    results = []
+    for done, c in enumerate(mine, start=1):
+        sel = idx[starts[min(c, len(starts) - 1)]:][:chunk]
         res = fn(place(jax.tree.map(lambda a: a[sel], grid)), place(keys[sel]))
-        res = {k: np.asarray(v) for k, v in res.items()}
-        for j, cell in enumerate(sel):
+        results.append({k: np.asarray(v) for k, v in res.items()})
+        if progress is not None:
+            progress(min(done * chunk * count, cells), cells)
+    if count > 1:
+        every = gather_trees(results)
+        results = [every[c % count][c // count] for c in range(len(starts))]
+    rows = []
+    for start, res in zip(starts, results):
+        for j, cell in enumerate(idx[start:start + chunk]):
             if start + j >= cells:
                 break
             row = {"drone_speed_mult": float(np.asarray(grid.drone_speed_mult)[cell]),
                    "gate_speed_mult": float(np.asarray(grid.gate_speed_mult)[cell])}
             row.update(summarize_batches({k: v[j] for k, v in res.items()}, batches))
             rows.append(row)
-        if progress is not None:
-            progress(min(start + chunk, cells), cells)
     return rows
