@@ -25,7 +25,7 @@ _SUBMODULES = ("imm", "env", "gates", "geometry", "params", "trajectory", "evalu
                "networks", "run_folder", "brax_env",
                "gym_env", "plots", "figures", "scripted", "io", "cli", "scenarios", "presets", "train_config",
                "compilation", "evaluator", "resume", "run_plan", "checkpoints", "epochs", "program_cache", "course",
-               "overrides")
+               "overrides", "distributed")
 
 __all__ = sorted(_ATTRS) + ["ACTION_SIZE", "imm"]
 
