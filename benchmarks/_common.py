@@ -15,6 +15,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict:
+    """What the figures were measured on: the backend ("cpu", "gpu", "tpu") and
+    the devices by kind, so that a GPU figure is labelled as one."""
     import jax
 
     return {
@@ -23,8 +25,15 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
         "devices": [str(d) for d in jax.devices()],
     }
+
+
+def describe(m: dict) -> str:
+    """``machine()`` in one line, printed before a benchmark's figures."""
+    return (f"backend {m['backend']}, {len(m['devices'])} x {m['device_kind']} ({', '.join(m['devices'])}), "
+            f"{m['cpu_count']} CPU cores, jax {m['jax']}")
 
 
 def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:

@@ -6,7 +6,9 @@ Each measurement is one jitted call that resets ``n`` envs and runs ``steps``
 vmapped steps under lax.scan with random actions (biased forward); the figure
 is the median over ``repeats`` calls after a warm-up (compile) call. There is no
 auto-reset: an episode that ends stays frozen but is still computed, as it is
-inside a training batch. Saves benchmarks/results/bench_env.json.
+inside a training batch. Prints (and records under "machine") the backend and
+device first, so that a GPU figure is labelled as one. Saves
+benchmarks/results/bench_env.json.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
-from benchmarks._common import machine, save_json  # noqa: E402
+from benchmarks._common import describe, machine, save_json  # noqa: E402
 
 
 def make_run(n: int, steps: int, params: dg.EnvParams):
@@ -104,6 +106,8 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
+    facts = machine()
+    print(describe(facts), flush=True)
     rows = []
     for mode in args.modes:
         for n in args.envs:
@@ -115,7 +119,7 @@ def main(argv=None) -> None:
     print(f"breakdown at {parts['num_envs']} envs, ms per step: whole env step {parts['env_step_ms']}, "
           f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}", flush=True)
     path = save_json("bench_env", {"benchmark": "bench_env", "command": "python benchmarks/bench_env.py " + " ".join(argv or sys.argv[1:]),
-                                   "machine": machine(), "results": rows, "breakdown": parts})
+                                   "machine": facts, "results": rows, "breakdown": parts})
     print(f"saved {path}")
 
 

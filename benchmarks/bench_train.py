@@ -16,6 +16,8 @@ process, and peak memory is that process's), with its summary.json read back.
   second measured, with its programs loaded): steady training steps/s (env
   steps between the first and last epoch-end over the wall time between
   them) and the process's peak resident memory.
+Prints (and records as "trained_on" and "machine") the backend and device
+train.py ran on, so that a GPU figure is labelled as one.
 Saves benchmarks/results/bench_train.json.
 """
 
@@ -30,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import RESULTS, machine, save_json, train_process  # noqa: E402
+from benchmarks._common import RESULTS, describe, machine, save_json, train_process  # noqa: E402
 
 
 def steady_sps(rows: list[dict]) -> float:
@@ -50,11 +52,21 @@ def main(argv=None) -> None:
     work = Path(tempfile.mkdtemp(prefix="bench_train-"))
     cache = str(work / "cache")
     out: dict = {"benchmark": "bench_train", "command": "python benchmarks/bench_train.py " + " ".join(argv or sys.argv[1:]),
-                 "machine": machine()}
+                 "machine": None}  # at the end: JAX here would take a GPU's memory from train.py's processes
+    said: list = []
+
+    def label(run: dict) -> dict:
+        """Prints once what train.py ran on (its summary.json's backend and device)."""
+        if not said:
+            said.append(True)
+            s = run["summary"]
+            out["trained_on"] = {"backend": s.get("backend"), "device": s.get("device")}
+            print(f"train.py runs on backend {s.get('backend')}, device {s.get('device')}", flush=True)
+        return run
     if "timing" in args.parts:
         # Repeated: on this shared 2-core VM one process's wall time varies by
         # ~15 % from run to run; the goal is read on the medians.
-        colds = [train_process(["--num-envs", "1024"], work / f"cold{i}", str(work / f"cold-cache{i}"))
+        colds = [label(train_process(["--num-envs", "1024"], work / f"cold{i}", str(work / f"cold-cache{i}")))
                  for i in range(args.cold_runs)]
         warms = [train_process(["--num-envs", "1024"], work / f"warm{i}", str(work / "cold-cache0"))
                  for i in range(args.warm_runs)]
@@ -80,7 +92,7 @@ def main(argv=None) -> None:
     if "seeds" in args.parts:
         runs = []
         for seed in args.seeds:
-            r = train_process(["--num-envs", "1024", "--seed", str(seed)], work / f"seed{seed}", cache)
+            r = label(train_process(["--num-envs", "1024", "--seed", str(seed)], work / f"seed{seed}", cache))
             s = r["summary"]
             runs.append({"seed": seed, "success_rate": s["success_rate"], "reward_per_action": s["reward_per_action"],
                          "mean_episode_length": s["mean_episode_length"], "episodes": s["episodes"],
@@ -100,7 +112,7 @@ def main(argv=None) -> None:
             # a first run fills the caches: the measured one's epochs do not
             # share the CPU with the evaluator's compile (train() overlaps them)
             train_process(["--num-envs", str(n)], work / f"envs{n}-first", cache)
-            r = train_process(["--num-envs", str(n)], work / f"envs{n}", cache)
+            r = label(train_process(["--num-envs", str(n)], work / f"envs{n}", cache))
             s = r["summary"]
             rows.append({"num_envs": n, "steady_steps_per_s": round(steady_sps(r["metrics"])),
                          "peak_rss_mb": s.get("peak_rss_mb"), "success_rate": s["success_rate"],
@@ -108,6 +120,8 @@ def main(argv=None) -> None:
             print(f"{n:5d} envs: {rows[-1]['steady_steps_per_s']:,} steps/s, peak {s.get('peak_rss_mb')} MB, "
                   f"success {100 * s['success_rate']:.1f} %", flush=True)
         out["scaling"] = rows
+    out["machine"] = machine()
+    print(describe(out["machine"]), flush=True)
     previous = RESULTS / "bench_train.json"
     if previous.exists():  # the parts not run this time keep their last results
         from dronegates_jax.io import read_json

@@ -201,6 +201,8 @@ def _finish(out: Path, config: TrainConfig, plan: RunPlan, setup: CompileSetup, 
     # the init, reset, collect, learn and evaluator programs: loaded from the program cache or compiled
     summary["programs"] = {"loaded": setup.programs.hits, "compiled": setup.programs.misses}
     summary["peak_rss_mb"] = _peak_rss_mb()
+    # what the figures above were measured on (a GPU's are labelled as such)
+    summary["backend"], summary["device"] = jax.default_backend(), jax.local_devices()[0].device_kind
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 2)
     write_json(out / SUMMARY_FILE, summary)
     return summary
