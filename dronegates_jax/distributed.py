@@ -217,7 +217,9 @@ def relay(pipe, target, fatal_too):
             if ended:
                 continue  # the rest of the fatal log: its status' other lines and the stack trace
             m = fatal.match(line) if fatal_too else None
-            if m:
+            if fatal_too and line.startswith("error: "):  # run_main's own: the one line, whatever follows
+                ended = True
+            elif m:
                 text = m.group(1)
                 status = text.split("absl::Status: ", 1)[-1].strip().split(". ", 1)[0].rstrip(".")[:240]
                 if "Terminating process because the JAX distributed service" in text:
@@ -400,8 +402,7 @@ def run_main(main: Callable[[], int]) -> int:
         if not processes().several:
             raise
         if _is_runtime_error(err):
-            print(f"error: process {processes().index}: another process of the run stopped or cannot be reached "
-                  f"({_first_line(err)})", file=sys.stderr, flush=True)
+            _say(f"another process of the run stopped or cannot be reached ({_first_line(err)})")
             _leave(2)
         traceback.print_exc()
         _leave(1)
@@ -411,13 +412,20 @@ def run_main(main: Callable[[], int]) -> int:
         try:
             sync("dronegates_jax: done")
         except Exception as err:
-            print(f"error: process {processes().index}: another process of the run stopped before the end "
-                  f"({_first_line(err)})", file=sys.stderr, flush=True)
+            _say(f"another process of the run stopped before the end ({_first_line(err)})")
             _leave(2)
     return code
 
 
 _PEER_GONE = ("Gloo", "gloo", "Connection closed", "Connection reset", "UNAVAILABLE", "heartbeat", "Socket closed")
+
+
+def _say(message: str) -> None:
+    """``error: process I: message`` through the relay (the C-level stderr):
+    when JAX's runtime aborts this process at the same moment, the relay
+    writes whichever of the two lines comes first, not both."""
+    sys.stderr.flush()
+    os.write(2, f"error: process {processes().index}: {message}\n".encode())
 
 
 def _is_runtime_error(err: BaseException) -> bool:

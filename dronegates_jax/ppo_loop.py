@@ -181,6 +181,7 @@ class PPOLoop:
             discounting=s.discounting, reward_scaling=s.reward_scaling, gae_lambda=s.gae_lambda,
             clipping_epsilon=s.clipping_epsilon, normalize_advantage=s.normalize_advantage,
             vf_coefficient=s.vf_loss_coefficient)
+        self._loss_fn = loss_fn  # (params, normalizer, data, key) -> (loss, metrics)
         self._loss_and_grad = (gradients.loss_and_pgrad(loss_fn, pmap_axis_name=AXIS, has_aux=True)
                                if self.processes == 1 else _loss_and_flat_pgrad(loss_fn))
         self._reset = jax.pmap(env.reset, axis_name=AXIS)
@@ -413,10 +414,12 @@ class PPOLoop:
 def _loss_and_flat_pgrad(loss_fn: Callable):
     """Brax's ``loss_and_pgrad`` with the gradients averaged across the pmap
     axis as one vector: one all-reduce per minibatch instead of one per
-    parameter array. Across processes (gloo on CPU) each all-reduce costs
-    milliseconds whatever its size: measured 1.7 s against 0.16 s a training
-    step of PPO's 40 minibatches at 64 envs, 2 processes on 2 cores. The same
-    averages (the elements are summed alike), only packed together."""
+    parameter array. Across processes (gloo on CPU) an all-reduce costs
+    milliseconds whatever its size, and each waits for the slower process:
+    a training step of PPO's 40 minibatches at 64 envs, 2 processes on 2
+    busy cores, once took 1.7 s with the 12 arrays and 0.16 s packed, though
+    at other times the two were close (benchmarks/bench_scale.py measures
+    both). The same averages (the elements are summed alike), only packed."""
     from jax.flatten_util import ravel_pytree
 
     value_and_grad = jax.value_and_grad(loss_fn, has_aux=True)
