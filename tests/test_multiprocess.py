@@ -4,7 +4,9 @@ on CPU). One reduced 2-process run is shared by the module; it is resumed
 with two processes, and that continuation's process 1 is killed after its
 first checkpoint: the survivor must end with one line, in seconds, and the
 folder keeps loading and flying. The 2-process sweep must equal the 1-process
-sweep cell for cell; bad input fails with one line and exit status 2."""
+sweep cell for cell; two processes with one device each must train as one
+process with two devices (given its keys), bit for bit; bad input fails with
+one line and exit status 2."""
 
 import json
 import os
@@ -28,20 +30,68 @@ SMALL = ["--num-envs", "64", "--timesteps", str(4 * EPOCH_STEPS), "--epochs", "4
 PROGRESS = ("train [", "sweep [", "sweep (process")  # the progress bar's lines
 
 
+# The PPO loop on test_ppo_loop's point mass: one process with two (forced)
+# devices, or each of two processes with one, drawing the envs' and epochs'
+# keys as the one process does and taking its share (a subclass of the
+# loop), so both must give the same parameters bit for bit.
+ALIGNED = """
+import json, os, sys
+import jax
+if len(sys.argv) > 2:
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[3]))
+import jax.numpy as jnp, numpy as np
+sys.path.insert(0, os.path.join(os.environ["PYTHONPATH"], "tests"))
+from test_ppo_loop import EPISODE, SETTINGS, PointMass, factory, wrap
+from dronegates_jax._brax import ppo_losses, running_statistics, specs
+from dronegates_jax.ppo_loop import PPOLoop
+
+
+class OneProcessKeys(PPOLoop):
+    def share(self, keys):
+        return keys[self.process_index * self.devices:(self.process_index + 1) * self.devices]
+
+    def _first_keys_and_params(self, key):
+        global_key, local_key = jax.random.split(key)
+        local_key, key_env, _ = jax.random.split(jax.random.fold_in(local_key, 0), 3)
+        key_policy, key_value = jax.random.split(global_key)
+        key_envs = self.share(jax.random.split(key_env, self.num_envs).reshape(self.devices * self.processes, -1, 2))
+        params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
+                                             value=self.network.value_network.init(key_value))
+        normalizer = running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32")))
+        return key_envs, local_key, params, self.optimizer.init(params), normalizer
+
+    def _epoch_keys(self, state):
+        epoch_key, local_key = jax.random.split(state.key)
+        return self.share(jax.random.split(epoch_key, self.devices * self.processes)), local_key
+
+
+loop = OneProcessKeys(wrap(PointMass(), episode_length=EPISODE, action_repeat=1), SETTINGS, factory, 16,
+                      devices=2 // jax.process_count(), training_steps_per_epoch=3)
+state = loop.init(7)
+for _ in range(2):
+    state, _ = loop.epoch(state)
+if jax.process_index() == 0:
+    print(json.dumps([np.asarray(x).tolist() for x in jax.tree.leaves(loop.params(state))]))
+"""
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def launch(script, args, logs: Path, name: str, cache: Path, n: int = 2):
+def launch(script, args, logs: Path, name: str, cache: Path, n: int = 2, own=None):
     """``n`` processes of ``script`` joined through a coordinator on a free
-    local port; stdout and stderr of process i in logs/<name><i>.out / .err."""
+    local port (process i also gets ``own[i]``, where given); stdout and
+    stderr of process i in logs/<name><i>.out / .err."""
     port = free_port()
     env = {**os.environ, "DRONEGATES_JAX_CACHE": str(cache)}
     procs = []
     for i in range(n):
-        flags = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n), "--process-id", str(i)]
+        flags = ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(n), "--process-id", str(i),
+                 *(own[i] if own else [])]
         with open(logs / f"{name}{i}.out", "w") as out, open(logs / f"{name}{i}.err", "w") as err:
             procs.append(subprocess.Popen([sys.executable, str(ROOT / script), *args, *flags], stdout=out,
                                           stderr=err, cwd=ROOT, env=env))
@@ -190,6 +240,35 @@ def test_a_killed_coordinator_ends_the_other_process_with_one_line(work, cache):
     assert code != 0
     line = one_error_line(work / "coord1.err")
     assert line.startswith("error: process 1: JAX's distributed runtime ended this process"), line
+
+
+def test_two_processes_average_the_gradients_as_one_process_with_two_devices(work):
+    """Brax's multi-device PPO (pmap, pmean of the gradients, psum of the
+    normaliser) on one process with two devices, against two processes with
+    one each, given the same keys: the same parameters, bit for bit."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TF_CPP_MIN_LOG_LEVEL": "3"}
+    one = subprocess.run([sys.executable, "-c", ALIGNED, "one"], capture_output=True, text=True, timeout=300,
+                         env={**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert one.returncode == 0, one.stderr[-2000:]
+    address = f"127.0.0.1:{free_port()}"
+    procs = [subprocess.Popen([sys.executable, "-c", ALIGNED, "two", address, str(i)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True, env=env) for i in (0, 1)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], [o[1][-2000:] for o in outs]
+    a, b = json.loads(one.stdout.strip().splitlines()[-1]), json.loads(outs[0][0].strip().splitlines()[-1])
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_processes_started_with_different_flags_exit_2_with_one_line(work, cache):
+    procs = launch("train.py", ["--out", str(work / "differ")], work, "differ", cache,
+                   own=[["--num-envs", "64"], ["--num-envs", "128"]])
+    assert wait_all(procs, timeout=120) == [2, 2]
+    for i in (0, 1):
+        line = one_error_line(work / f"differ{i}.err")
+        assert "the processes were started with different flags (process 0 vs process 1: num_envs: 64 vs 128)" \
+            in line, line
 
 
 @pytest.mark.parametrize("script,flags,needle", [
