@@ -55,6 +55,13 @@ def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:
             "summary": read_json(out / "summary.json"), "metrics": read_float_csv(out / "metrics.csv")}
 
 
+def steady_sps(rows: list[dict]) -> float:
+    """Env steps/s between the first and the last epoch-end of metrics.csv's
+    rows: the training rate, less the start-up and the first epoch's compiles."""
+    a, b = rows[0], rows[-1]
+    return (float(b["env_steps"]) - float(a["env_steps"])) / (float(b["wall_seconds"]) - float(a["wall_seconds"]))
+
+
 def save_json(name: str, payload: dict) -> Path:
     """Writes benchmarks/results/<name>.json atomically and returns its path."""
     from dronegates_jax.io import write_json

@@ -40,7 +40,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import describe, machine, save_json  # noqa: E402
+from benchmarks._common import describe, machine, save_json, steady_sps  # noqa: E402
 
 
 def free_port() -> int:
@@ -66,11 +66,6 @@ def run_processes(cmd: list[str], n: int, logs: Path, name: str, cache: str) -> 
         raise RuntimeError(f"{' '.join(cmd)} x {n} failed ({codes}):\n"
                            + (logs / f"{name}0.err").read_text()[-2000:])
     return wall
-
-
-def steady_sps(rows: list[dict]) -> float:
-    a, b = rows[0], rows[-1]
-    return (float(b["env_steps"]) - float(a["env_steps"])) / (float(b["wall_seconds"]) - float(a["wall_seconds"]))
 
 
 def train(n: int, args, work: Path, cache: str) -> dict:

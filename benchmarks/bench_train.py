@@ -32,12 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import RESULTS, describe, machine, save_json, train_process  # noqa: E402
-
-
-def steady_sps(rows: list[dict]) -> float:
-    a, b = rows[0], rows[-1]
-    return (float(b["env_steps"]) - float(a["env_steps"])) / (float(b["wall_seconds"]) - float(a["wall_seconds"]))
+from benchmarks._common import RESULTS, describe, machine, save_json, steady_sps, train_process  # noqa: E402
 
 
 def main(argv=None) -> None:
