@@ -240,16 +240,22 @@ class PPOLoop:
         (D, N/D, 2), the next epoch's key, the initial networks, optimiser state
         and normaliser; one jitted program instead of dozens of eager ops."""
         global_key, local_key = jax.random.split(key)
-        local_key = jax.random.fold_in(local_key, jax.process_index())
-        local_key, key_env, _eval_key = jax.random.split(local_key, 3)
+        local_key, key_env, _eval_key = jax.random.split(self._process_key(local_key), 3)
         key_policy, key_value = jax.random.split(global_key)
-        # as ppo.train: each process steps num_envs / process_count of the envs
-        key_envs = jax.random.split(key_env, self.num_envs // jax.process_count())
-        key_envs = key_envs.reshape(self.devices, -1, *key_env.shape)
+        key_envs = self._env_keys(key_env)
         params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
                                              value=self.network.value_network.init(key_value))
         normalizer = running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32")))
         return key_envs, local_key, params, self.optimizer.init(params), normalizer
+
+    def _process_key(self, key: jax.Array) -> jax.Array:
+        """This process's own key (ppo.train folds in the process index)."""
+        return jax.random.fold_in(key, self.process_index)
+
+    def _env_keys(self, key_env: jax.Array) -> jax.Array:
+        """The reset keys of this process's envs, (D, N / (D * P), 2): as
+        ppo.train, each process steps num_envs / process_count of them."""
+        return jax.random.split(key_env, self.num_envs // self.processes).reshape(self.devices, -1, *key_env.shape)
 
     def _replicate(self, tree):
         """One copy per device, laid out as the epoch's own outputs are."""

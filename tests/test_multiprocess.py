@@ -40,10 +40,9 @@ import jax
 if len(sys.argv) > 2:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[3]))
-import jax.numpy as jnp, numpy as np
+import numpy as np
 sys.path.insert(0, os.path.join(os.environ["PYTHONPATH"], "tests"))
 from test_ppo_loop import EPISODE, SETTINGS, PointMass, factory, wrap
-from dronegates_jax._brax import ppo_losses, running_statistics, specs
 from dronegates_jax.ppo_loop import PPOLoop
 
 
@@ -51,15 +50,11 @@ class OneProcessKeys(PPOLoop):
     def share(self, keys):
         return keys[self.process_index * self.devices:(self.process_index + 1) * self.devices]
 
-    def _first_keys_and_params(self, key):
-        global_key, local_key = jax.random.split(key)
-        local_key, key_env, _ = jax.random.split(jax.random.fold_in(local_key, 0), 3)
-        key_policy, key_value = jax.random.split(global_key)
-        key_envs = self.share(jax.random.split(key_env, self.num_envs).reshape(self.devices * self.processes, -1, 2))
-        params = ppo_losses.PPONetworkParams(policy=self.network.policy_network.init(key_policy),
-                                             value=self.network.value_network.init(key_value))
-        normalizer = running_statistics.init_state(specs.Array((self.obs_size,), jnp.dtype("float32")))
-        return key_envs, local_key, params, self.optimizer.init(params), normalizer
+    def _process_key(self, key):
+        return jax.random.fold_in(key, 0)
+
+    def _env_keys(self, key_env):
+        return self.share(jax.random.split(key_env, self.num_envs).reshape(self.devices * self.processes, -1, 2))
 
     def _epoch_keys(self, state):
         epoch_key, local_key = jax.random.split(state.key)
