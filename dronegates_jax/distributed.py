@@ -211,19 +211,23 @@ fatal = re.compile(r"F\d{4} \d\d:\d\d:\d\d\.\d+ +\d+ \S+:\d+\] (.*)")
 
 def relay(pipe, target, fatal_too):
     ended = False
-    with os.fdopen(pipe, "rb") as lines:
-        for raw in lines:
-            line = raw.decode("utf-8", "replace")
+    with os.fdopen(pipe, "rb") as stream:
+        lines = (raw.decode("utf-8", "replace") for raw in stream)
+        for line in lines:
             if ended:
                 continue  # the rest of the fatal log: its status' other lines and the stack trace
             m = fatal.match(line) if fatal_too else None
             if fatal_too and line.startswith("error: "):  # run_main's own: the one line, whatever follows
                 ended = True
             elif m:
-                text = m.group(1)
+                text, rest = m.group(1), ""
+                for more in lines:  # the status' other lines, up to the stack trace
+                    if more.startswith("*** Check failure"):
+                        break
+                    rest += more
                 status = text.split("absl::Status: ", 1)[-1].strip().split(". ", 1)[0].rstrip(".")[:240]
                 if "Terminating process because the JAX distributed service" in text:
-                    why = ("not every process joined in time" if "RegisterTask" in text
+                    why = ("not every process joined in time" if "RegisterTask" in text + rest
                            else "another process of the run stopped, or the coordinator (process 0) is gone")
                     line = f"error: {who}: JAX's distributed runtime ended this process: {why} ({status})\n"
                 else:
