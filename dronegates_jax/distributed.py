@@ -124,10 +124,10 @@ def check_flags(args) -> Launch | None:
         fail(f"--num-processes must be a positive integer, got {n}")
     if not 0 <= i < n:
         fail(f"--process-id {i} is outside 0..{n - 1} (--num-processes {n})")
-    host, port = _address(args.coordinator)
+    _address(args.coordinator)
     if n == 1:
         return None  # one process: nothing to coordinate
-    return Launch(f"{host}:{port}", n, i, timeout)
+    return Launch(args.coordinator, n, i, timeout)
 
 
 def _address(text: str) -> tuple[str, int]:
