@@ -15,6 +15,8 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine() -> dict:
+    """What the figures were measured on: the backend ("cpu", "gpu", "tpu") and
+    the devices by kind, so that a GPU figure is labelled as one."""
     import jax
 
     return {
@@ -23,8 +25,15 @@ def machine() -> dict:
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
+        "device_kind": jax.devices()[0].device_kind,
         "devices": [str(d) for d in jax.devices()],
     }
+
+
+def describe(m: dict) -> str:
+    """``machine()`` in one line, printed before a benchmark's figures."""
+    return (f"backend {m['backend']}, {len(m['devices'])} x {m['device_kind']} ({', '.join(m['devices'])}), "
+            f"{m['cpu_count']} CPU cores, jax {m['jax']}")
 
 
 def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:
@@ -44,6 +53,13 @@ def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{res.stderr[-2000:]}")
     return {"command": "python train.py " + " ".join(args), "process_wall_s": round(wall, 2),
             "summary": read_json(out / "summary.json"), "metrics": read_float_csv(out / "metrics.csv")}
+
+
+def steady_sps(rows: list[dict]) -> float:
+    """Env steps/s between the first and the last epoch-end of metrics.csv's
+    rows: the training rate, less the start-up and the first epoch's compiles."""
+    a, b = rows[0], rows[-1]
+    return (float(b["env_steps"]) - float(a["env_steps"])) / (float(b["wall_seconds"]) - float(a["wall_seconds"]))
 
 
 def save_json(name: str, payload: dict) -> Path:
