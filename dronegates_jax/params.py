@@ -125,8 +125,11 @@ class EnvParams:
 
     def __post_init__(self):
         for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
             if f.metadata.get("pytree_node", True):
-                object.__setattr__(self, f.name, _coerce(getattr(self, f.name)))
+                object.__setattr__(self, f.name, _coerce(value))
+            elif isinstance(value, list):  # a static field from JSON (imm_models): hashable, as jit needs
+                object.__setattr__(self, f.name, tuple(value))
 
     @property
     def num_gates(self) -> int:
@@ -208,6 +211,15 @@ class EnvParams:
         if v["check_feasibility"] not in (0.0, 1.0):
             _bad(f"check_feasibility must be 0 or 1, got {float(v['check_feasibility'])}")
         return self
+
+
+def is_static(name: str) -> bool:
+    """Whether EnvParams field ``name`` is static (a str or tuple that fixes the
+    program: obs_mode, horizon_mode, imm_models, imm_prediction), not a pytree leaf."""
+    return not _FIELDS[name].metadata.get("pytree_node", True)
+
+
+_FIELDS = {f.name: f for f in dataclasses.fields(EnvParams)}
 
 
 def _bad(message: str) -> None:

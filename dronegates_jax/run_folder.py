@@ -26,7 +26,7 @@ from dronegates_jax import env as core
 from dronegates_jax._brax import running_statistics, specs
 from dronegates_jax.io import read_json
 from dronegates_jax.networks import make_policy_fn, network_factory
-from dronegates_jax.params import EnvParams
+from dronegates_jax.params import EnvParams, is_static
 
 CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
 TRAINER_FILE = "trainer_state.msgpack"
@@ -98,7 +98,7 @@ def env_params_to_json(params: EnvParams) -> dict[str, Any]:
     out = {}
     for f in dataclasses.fields(params):
         v = getattr(params, f.name)
-        out[f.name] = v if isinstance(v, str) else np.asarray(v).tolist()
+        out[f.name] = v if isinstance(v, str) else list(v) if isinstance(v, tuple) else np.asarray(v).tolist()
     return out
 
 
@@ -113,7 +113,7 @@ def env_params_from_json(d: dict[str, Any]) -> EnvParams:
     unknown = set(d) - names
     if unknown:
         raise RunError(f"config.json has unknown env parameters {sorted(unknown)}; it comes from another version")
-    kw = {k: (v if k == "obs_mode" else np.asarray(v, np.float32)) for k, v in d.items()}
+    kw = {k: (v if is_static(k) else np.asarray(v, np.float32)) for k, v in d.items()}
     return EnvParams(**kw)
 
 
