@@ -142,11 +142,11 @@ def main(argv=None) -> int:
     else:
         results = [evaluation.evaluate(run.policy, params, key, args.episodes) for run, params in zip(runs, courses)]
         result = results[0] if len(runs) == 1 else evaluation.across_runs(results)
-        payload = {"runs": [str(r.path) for r in runs], "episodes_per_run": args.episodes,
+        # the run folders, not across_runs' count of them
+        payload = {**result, "runs": [str(r.path) for r in runs], "episodes_per_run": args.episodes,
                    "spread": "over 8 episode batches" if len(runs) == 1 else "across runs",
                    "course": {"scenario": args.scenario, "set": change},
-                   "speeds": {k: float(getattr(courses[0], k)) for k in ("drone_speed_mult", "gate_speed_mult")},
-                   **result}
+                   "speeds": {k: float(getattr(courses[0], k)) for k in ("drone_speed_mult", "gate_speed_mult")}}
         if len(runs) > 1:
             payload["per_run"] = results
         path = write_json(out / "eval.json", payload)

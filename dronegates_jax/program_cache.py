@@ -57,11 +57,12 @@ _VERSIONED = ("jax", "jaxlib", "brax", "flax", "optax", "chex", "numpy")
 _CONFIG_IGNORED = ("compilation_cache", "persistent_cache", "log_compiles", "explain_cache_misses")
 
 
-def environment_digest() -> str:
-    """What every program's key shares: this package's source, library
-    versions, JAX's configuration, XLA_FLAGS, the CPU and the devices."""
+def environment_digest(package: Path | None = None) -> str:
+    """What every program's key shares: this package's source (``package``:
+    the folder of its modules, this one by default), library versions, JAX's
+    configuration, XLA_FLAGS, the CPU and the devices."""
     h = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
+    for path in sorted((package or Path(__file__).parent).glob("*.py")):
         h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
     versions = {}
     for name in _VERSIONED:

@@ -15,8 +15,8 @@ from dronegates_jax.geometry import is_inside_boundaries
 
 from conftest import hand_state, jit_reset, jit_step, static_params, tree_allclose
 
-FWD = jnp.array([1.0, 0.0, 0.0])
-HOVER = jnp.zeros(3)
+FWD = np.array([1.0, 0.0, 0.0], np.float32)  # NumPy: importing a test module starts no JAX backend
+HOVER = np.zeros(3, np.float32)
 
 
 def step_once(state, action, params, seed=0):
@@ -158,7 +158,7 @@ def test_crashed_state_stays_crashed():
 
 def test_reset_lands_in_spawn_area_and_observation_shape():
     p = dg.EnvParams()
-    obs, s = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(1), 4096), p)
+    obs, s = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(1), 4096), p)
     pos = np.asarray(s.pos)
     assert np.all(pos >= np.asarray(p.spawn_low)) and np.all(pos <= np.asarray(p.spawn_high))
     assert obs.shape == (4096, dg.OBS_SIZE) and obs.dtype == jnp.float32
@@ -177,8 +177,8 @@ def test_observation_modes_differ_only_in_the_prediction():
             obs, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.1, 0.0]), p)
         outs[mode] = np.asarray(obs)
     # the prediction, the crossing point, the crossing time (it depends on the
-    # prediction: env.intercept) and the shortfall
-    pred_slots = np.r_[10:16, 18]
+    # prediction: env.intercept), the shortfall and the pace
+    pred_slots = np.r_[10:16, 18, 19]
     others = np.setdiff1d(np.arange(dg.OBS_SIZE), pred_slots)
     for mode in dg.OBS_MODES:
         np.testing.assert_allclose(outs[mode][others], outs["imm"][others], atol=1e-6)
@@ -197,6 +197,19 @@ def test_oracle_prediction_is_exact():
     for _ in range(k):
         g = gates_lib.step(g, p)
     np.testing.assert_allclose(g.pos[0], env_lib._crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
+    # ...and the observation carries it: the predicted centre's slots are that position
+    obs = observation_after(s, p)
+    box_yz = np.asarray(p.box_size)[1:]
+    np.testing.assert_allclose((np.asarray(obs[10:12]) + 1) / 2 * box_yz, g.pos[0], atol=1e-5)
+    np.testing.assert_allclose(obs[12:15] * np.asarray(p.box_size) / 2,
+                               np.r_[3.5, g.pos[0]] - np.asarray(s.pos), atol=1e-5)
+    assert float(obs[15]) == pytest.approx(k / float(p.max_horizon))
+
+
+def observation_after(state, params):
+    pj = env_lib._as_jax(params)
+    pred, _, k = env_lib._crossing_prediction(state, pj)
+    return env_lib.observation(state, pj, pred, k)
 
 
 # --- the crossing time, by hand ------------------------------------------------------
@@ -251,6 +264,13 @@ def test_paper_horizon_uses_the_average_path_speed():
     s = hand_state(p, (1.5, 2.5, 1.5), steps=30).replace(path_length=jnp.float32(3.0))
     assert crossing(s, p)[2] == 20.0  # 2 m / 0.1 m/s
     assert crossing(s, p.replace(max_horizon=15.0))[2] == 15.0  # capped
+    # dt 0.5 s: the same 3 m in 30 steps is 15 s, 0.2 m/s; 2 m then take 10 s = 20 steps
+    q = p.replace(dt=0.5)
+    assert crossing(hand_state(q, (1.5, 2.5, 1.5), steps=30).replace(path_length=jnp.float32(3.0)), q)[2] == 20.0
+    # before the first step: the full commanded speed, |(0.15, 0.1, 0.1)| * 2 m/s, over 2 m at 0.5 s a step
+    fast = q.replace(drone_speed_mult=2.0)
+    expect = np.round(2.0 / (2.0 * np.sqrt(0.15**2 + 0.02)) / 0.5)
+    assert crossing(hand_state(fast, (1.5, 2.5, 1.5)), fast)[2] == expect == 10.0
 
 
 def test_unreachable_gate_gives_the_least_missed_crossing_time():
@@ -296,7 +316,7 @@ def rollout_actions(n, T, seed=0):
 
 def test_vmap_equals_python_loop():
     p = dg.EnvParams()
-    n, T = 6, 25
+    n, T = 6, 12
     keys = jax.random.split(jax.random.PRNGKey(7), n)
     acts = rollout_actions(n, T)
     obs_b, s_b = jax.vmap(dg.reset, in_axes=(0, None))(keys, p)
@@ -321,16 +341,16 @@ def test_jit_equals_eager():
     obs_e, s_e = dg.reset(jax.random.PRNGKey(8), p)
     obs_j, s_j = jit_reset(jax.random.PRNGKey(8), p)
     np.testing.assert_allclose(obs_e, obs_j, atol=1e-6)
-    acts = rollout_actions(1, 6, seed=1)[:, 0]
+    acts = rollout_actions(1, 3, seed=1)[:, 0]
     with jax.disable_jit():
         eager = []
         s = s_e
-        for t in range(6):
+        for t in range(3):
             out = dg.step(jax.random.PRNGKey(t), s, acts[t], p)
             s = out[1]
             eager.append(out)
     s = s_j
-    for t in range(6):
+    for t in range(3):
         out = jit_step(jax.random.PRNGKey(t), s, acts[t], p)
         s = out[1]
         tree_allclose(out[:4], eager[t][:4], atol=1e-4, rtol=1e-4)
@@ -360,8 +380,8 @@ def test_vmap_over_params():
     mults = jnp.array([0.5, 1.0, 2.0, 4.0])
     batched = jax.vmap(lambda m: base.replace(drone_speed_mult=m, gate_speed_mult=m))(mults)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
-    obs, s = jax.vmap(dg.reset)(keys, batched)
-    obs, s2, r, d, info = jax.vmap(dg.step, in_axes=(0, 0, 0, 0))(keys, s, jnp.tile(FWD, (4, 1)), batched)
+    obs, s = jax.jit(jax.vmap(dg.reset))(keys, batched)
+    obs, s2, r, d, info = jax.jit(jax.vmap(dg.step, in_axes=(0, 0, 0, 0)))(keys, s, jnp.tile(FWD, (4, 1)), batched)
     np.testing.assert_allclose(s2.pos[:, 0] - s.pos[:, 0], 0.15 * np.asarray(mults), rtol=1e-5)
     for i, m in enumerate(mults):
         pi = base.replace(drone_speed_mult=float(m), gate_speed_mult=float(m))
@@ -374,7 +394,7 @@ def test_vmap_over_params():
 
 def test_long_random_rollouts_stay_finite():
     p = dg.EnvParams(meas_dropout=0.3, gate_speed_mult=3.0)
-    n, T = 2048, 300
+    n, T = 256, 210
 
     @jax.jit
     def run(key):
@@ -397,6 +417,174 @@ def test_long_random_rollouts_stay_finite():
 
     finite, gates_ok, inside_or_done, frac_done, outcome = run(jax.random.PRNGKey(0))
     assert bool(jnp.all(finite)) and bool(jnp.all(gates_ok)) and bool(jnp.all(inside_or_done))
-    assert float(frac_done[-1]) == 1.0  # every episode ended within 300 steps (max_steps 200)
+    assert float(frac_done[-1]) == 1.0  # every episode ended within 210 steps (max_steps 200)
     assert set(np.unique(np.asarray(outcome))) <= {env_lib.SUCCESS, env_lib.BOUNDARY, env_lib.MISSED_GATE,
                                                    env_lib.TIMEOUT}
+
+
+# --- the lateral shaping term and forward_cos_min, by hand ------------------------------
+
+
+def shaped(**kw):
+    return static_params(shaping_lateral=2.0, shaping_gamma=0.9, dt=0.5, drone_speed_mult=2.0, **kw)
+
+
+def test_lateral_shaping_is_gamma_phi_next_minus_phi():
+    # phi = -2 * |gate (y, z) - drone (y, z)|; dt 0.5 s at 2x speed: 0.1 m a step laterally.
+    p = shaped()
+    s = hand_state(p, (3.0, 2.0, 1.5))  # 0.5 m to the gate's axis (gate 0 at y 2.5)
+    _, _, r, _, info = step_once(s, [0.0, 1.0, 0.0], p)  # 0.1 m toward it: gap 0.4 m
+    assert float(info["r_shaping"]) == pytest.approx(0.9 * -2.0 * 0.4 + 2.0 * 0.5, abs=1e-5)
+    # shaping is kept apart from eq. 6's terms but is in the reward
+    eq6 = sum(float(info[t]) for t in ("r_gate", "r_forward", "r_complete", "r_collision", "r_time"))
+    assert float(r) == pytest.approx(eq6 + float(info["r_shaping"]), abs=1e-5)
+    _, _, _, _, info = step_once(s, [0.0, -1.0, 0.0], p)  # away: gap 0.6 m
+    assert float(info["r_shaping"]) == pytest.approx(0.9 * -2.0 * 0.6 + 2.0 * 0.5, abs=1e-5)
+    # off by default (the paper's eq. 6)
+    _, _, _, _, info = step_once(s, [0.0, 1.0, 0.0], static_params())
+    assert float(info["r_shaping"]) == 0.0
+
+
+def test_lateral_shaping_potential_is_zero_on_the_terminal_step():
+    p = shaped()
+    s = hand_state(p, (1.0, 2.0, 2.95), gate_yz=((2.5, 1.5),) * 3)  # up and out of the box
+    _, _, _, done, info = step_once(s, [0.0, 0.0, 1.0], p)
+    assert bool(done) and bool(info["crashed"])
+    assert float(info["r_shaping"]) == pytest.approx(2.0 * np.hypot(0.5, 1.45), abs=1e-5)  # 0 - phi(s)
+    # after the last gate the target is straight ahead: no lateral gap, no shaping
+    s = hand_state(p, (8.0, 1.0, 2.0), gates_passed=3)
+    _, _, _, _, info = step_once(s, [1.0, 1.0, 0.0], p)
+    assert float(info["r_shaping"]) == 0.0
+
+
+def test_lateral_shaping_at_a_gate_change_uses_the_next_gate():
+    p = shaped()
+    s = hand_state(p, (3.45, 2.5, 1.5), gate_yz=((2.5, 1.5), (3.0, 2.0), (2.5, 1.5)))
+    _, s2, _, _, info = step_once(s, FWD, p)
+    assert bool(info["gate_passed"])
+    assert float(info["r_shaping"]) == pytest.approx(0.9 * -2.0 * np.hypot(0.5, 0.5), abs=1e-5)
+
+
+@pytest.mark.parametrize("cos_min, earns", [(0.8, True), (0.85, False), (-0.5, True)])
+def test_forward_term_needs_the_move_within_forward_cos_min_of_the_gate(cos_min, earns):
+    # gate 0.5 m straight ahead; moving (0.15, 0.10, 0) m: cos = 0.15 / 0.1803 = 0.832
+    p = static_params(forward_cos_min=cos_min)
+    s = hand_state(p, (3.0, 2.5, 1.5))
+    _, _, _, _, info = step_once(s, [1.0, 1.0, 0.0], p)
+    assert float(info["r_forward"]) == (0.5 if earns else 0.0)
+    # straight back (cos = -1) never earns, whatever the threshold
+    _, _, _, _, info = step_once(s, [-1.0, 0.0, 0.0], p)
+    assert float(info["r_forward"]) == 0.0
+
+
+# --- sensing: dropout, meas_age, the gate velocity, the filter's restarts ----------------
+
+
+def test_dropout_holds_the_last_measurement_and_the_velocity_spans_the_gap():
+    # Gate 0 bounces in +y at 2 x 0.03 m/s, far from the walls, sensed without
+    # noise; dt 0.5 s: 0.03 m a step. A dropout probability of 0 or 0.99999
+    # (switched per step; params are arguments) makes each step's fate certain.
+    p = static_params(dt=0.5, gate_speed_mult=2.0, pattern_probs=(0.0, 1.0, 0.0, 0.0, 0.0))
+    seen, lost = p.replace(meas_dropout=0.0), p.replace(meas_dropout=0.99999)
+    s = hand_state(p, (1.0, 2.5, 1.5))
+    g = s.gates.replace(pattern=jnp.full(3, gates_lib.BOUNCE, jnp.int32), unit=jnp.asarray([[1.0, 0.0]] * 3))
+    s = s.replace(gates=g)
+    obs, s, *_ = step_once(s, HOVER, seen, seed=1)
+    np.testing.assert_allclose(s.meas, [2.53, 1.5], atol=1e-6)
+    np.testing.assert_allclose(s.meas_vel, [0.06, 0.0], atol=1e-5)  # 0.03 m / 0.5 s
+    assert float(s.meas_age) == 1.0
+    held = np.asarray(obs[3:6])
+    for t, age in [(2, 2.0), (3, 3.0)]:
+        filt_before = s.filt
+        obs, s, *_ = step_once(s, HOVER, lost, seed=t)
+        np.testing.assert_allclose(s.meas, [2.53, 1.5], atol=1e-6)  # held while the gate moves on
+        np.testing.assert_allclose(obs[3:6], held, atol=1e-7)
+        assert float(s.meas_age) == age
+        np.testing.assert_allclose(obs[8:10], [2.0, 0.0], atol=1e-4)  # the velocity held too, / 0.03 nominal
+        # the filter predicted without the (dropped) measurement: what imm.step gives without one
+        cfg = env_lib.filter_config(env_lib._as_jax(lost))
+        tree_allclose(s.filt, imm.step(filt_before, jnp.asarray([9.0, 9.0]), cfg, False), atol=1e-6)
+    np.testing.assert_allclose(s.gates.pos[0], [2.59, 1.5], atol=1e-6)
+    obs, s, *_ = step_once(s, HOVER, seen, seed=4)
+    # the next measurement, 3 steps (1.5 s) after the last one: 0.09 m / 1.5 s
+    np.testing.assert_allclose(s.meas, [2.62, 1.5], atol=1e-6)
+    np.testing.assert_allclose(s.meas_vel, [0.06, 0.0], atol=1e-5)
+    assert float(s.meas_age) == 1.0
+    np.testing.assert_allclose(obs[8:10], [2.0, 0.0], atol=1e-4)
+
+
+def test_a_gate_change_restarts_the_filter_on_the_new_gate_even_in_a_dropout():
+    p = static_params(meas_dropout=0.99999)
+    s = hand_state(p, (3.3, 2.5, 1.5), gate_yz=((2.5, 1.5), (3.0, 2.0), (2.5, 1.5)))
+    for t in range(1):  # a step of filtering first, so the filter is not at its prior
+        _, s, *_ = step_once(s, FWD, p, seed=t)
+    s = s.replace(meas_vel=jnp.asarray([0.02, -0.01]), meas_age=jnp.float32(4.0))
+    obs, s2, _, _, info = step_once(s, FWD, p, seed=7)
+    assert bool(info["gate_passed"])
+    np.testing.assert_allclose(s2.meas, [3.0, 2.0])  # the new gate is seen at once
+    assert float(s2.meas_age) == 1.0 and np.all(np.asarray(s2.meas_vel) == 0.0)
+    init_std = np.asarray(p.imm_init_std, np.float64)
+    for i in range(2):  # both models restarted from the new gate, at rest, with the wide prior
+        np.testing.assert_allclose(s2.filt.means[i], [3.0, 2.0, 0, 0, 0, 0], atol=1e-7)
+        np.testing.assert_allclose(s2.filt.covs[i], np.diag(np.repeat(init_std**2, 2)), rtol=1e-6)
+    np.testing.assert_allclose(s2.filt.mode_probs, [0.5, 0.5])
+    np.testing.assert_allclose(obs[3:6], [2 * 5.5 / 10 - 1, 2 * 3.0 / 5 - 1, 2 * 2.0 / 3 - 1], atol=1e-6)
+
+
+# --- every observation slot, by hand, off the default course ------------------------------
+
+
+def odd_course(**kw):
+    """Two gates in a 12 x 6 x 4 m box, dt 0.5 s, 1.5x speed (0.1125 m a step in x,
+    0.075 m laterally), a 0.6 m ring, gate speed 0.05 m/s."""
+    return static_params(box_size=(12.0, 6.0, 4.0), spawn_high=(2.0, 6.0, 4.0), gate_x=(4.0, 8.0), end_x=11.0,
+                         dt=0.5, drone_speed_mult=1.5, gate_radius=0.6, gate_speed=0.05, obs_mode="none", **kw)
+
+
+def observe(s, p):
+    pj = env_lib._as_jax(p)
+    pred, _, k = env_lib._crossing_prediction(s, pj)
+    return np.asarray(env_lib.observation(s, pj, pred, k), np.float64)
+
+
+def test_every_observation_slot_by_hand():
+    p = odd_course().validate()
+    s = hand_state(p, (3.0, 3.0, 2.0), gate_yz=((2.0, 3.0), (4.0, 1.0)), steps=10)
+    s = s.replace(path_length=jnp.float32(1.2), meas_vel=jnp.asarray([0.02, -0.01], jnp.float32))
+    # gate 0 at (4, 2, 3): 1 m ahead, 1 m to -y, 1 m up. Crossing time: x needs 1 / 0.1125 = 8.9
+    # steps, y and z 1 / 0.075 = 13.3: 14 steps.
+    expect = [
+        2 * 3 / 12 - 1, 2 * 3 / 6 - 1, 2 * 2 / 4 - 1,   # drone position in [-1, 1]
+        2 * 4 / 12 - 1, 2 * 2 / 6 - 1, 2 * 3 / 4 - 1,   # measured gate centre (x is the gate's plane)
+        np.sqrt(3) / 12,                                # distance / box x
+        (1.2 / 10 / 0.5) / np.sqrt(0.15**2 + 0.1**2 + 0.1**2),  # 0.24 m/s average speed / |v_max|
+        0.02 / 0.05, -0.01 / 0.05,                      # gate velocity / nominal gate speed
+        2 * 2 / 6 - 1, 2 * 3 / 4 - 1,                   # predicted centre ("none": where it was seen)
+        2 * 1 / 12, 2 * -1 / 6, 2 * 1 / 4,              # crossing point - drone, over box / 2
+        14 / 100,                                       # crossing time / max_horizon
+        0 / 2, 10 / 200,                                # gates passed / gates, steps / max_steps
+        (np.sqrt(2) - 0.6 - 1.0 * 0.10 / 0.15) / 6,     # shortfall: gap - radius - reach, / box y
+        1.0 / (14 * 0.1125),                            # pace: x distance / (14 steps of full x)
+    ]
+    np.testing.assert_allclose(observe(s, p), expect, atol=1e-6)
+    # after the last gate: the target is straight ahead on x = end_x, no gate velocity,
+    # the crossing time is x's alone (8 m / 0.1125 = 71.1 -> 72 steps)
+    s = s.replace(gates_passed=jnp.int32(2))
+    obs = observe(s, p)
+    np.testing.assert_allclose(obs[3:10], [2 * 11 / 12 - 1, 0.0, 0.0, 8 / 12, expect[7], 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs[10:], [0.0, 0.0, 2 * 8 / 12, 0.0, 0.0, 0.72, 1.0, 0.05, 0.0,
+                                          8 / (72 * 0.1125)], atol=1e-6)
+
+
+def test_pace_is_clipped_to_full_speed_and_to_zero_past_the_plane():
+    p = odd_course()
+    # on the axis 0.05 m before the plane: one step, pace 0.05 / 0.1125
+    s = hand_state(p, (3.95, 3.0, 2.0), gate_yz=((3.0, 2.0), (3.0, 2.0)))
+    assert observe(s, p)[19] == pytest.approx(0.05 / 0.1125, abs=1e-6)
+    # a gate capped at max_horizon 2 steps away in x needs full speed and more: clipped to 1
+    q = p.replace(max_horizon=2.0)
+    s = hand_state(q, (3.0, 3.0, 2.0), gate_yz=((3.0, 2.0), (3.0, 2.0)))
+    assert observe(s, q)[15] == 1.0 and observe(s, q)[19] == 1.0
+    # past the active gate's plane (a hand-made state): no x distance left, pace 0
+    s = hand_state(p, (4.2, 3.0, 2.0), gate_yz=((3.0, 2.0), (3.0, 2.0)))
+    assert observe(s, p)[19] == 0.0

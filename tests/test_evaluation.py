@@ -3,6 +3,7 @@ the grid), and eval.py's outputs and one-line errors."""
 
 import json
 import pickle
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -19,6 +20,8 @@ from dronegates_jax.scripted import steer_to_prediction
 from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
 from dronegates_jax.training import TrainConfig
 
+from conftest import load_cli, one_error_line, static_params
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -31,15 +34,66 @@ def test_policy_that_leaves_the_box_never_succeeds():
     assert out["success_rate"] == 0.0 and out["ended_boundary"] == 1.0
     assert out["mean_episode_length"] <= 31  # z <= 3 m at 0.1 m/s
     assert out["success_rate_std"] == 0.0 and out["episodes"] == 256
-    # reward per action by hand: -100 once, -0.65 per step, no forward term (moving up)
-    expected = np.mean([(-100 - 0.65 * n) / n for n in range(1, 31)])
-    assert -100 < out["reward_per_action"] < expected / 2  # dominated by the crash
+
+
+def test_flying_up_earns_exactly_its_hand_computed_reward():
+    """Static gates: every episode's return by hand from its start. Flying up
+    crashes through the ceiling on the first step above z = 3 m (n steps, -100
+    once, -0.65 a step) and earns the forward term (0.5) on each step that ends
+    closer to a gate above it: while the gate's centre is more than 0.05 m
+    (half a step) above the drone."""
+    params = static_params()
+    key = jax.random.PRNGKey(0)
+    rec = jax.jit(evaluation.rollout, static_argnums=(0, 3, 4, 5))(fly_up, params, key, 256, 200, True)
+    out = evaluation.summarize_batches(rec, 8)
+    z0 = np.asarray(rec["start_pos"][:, 2], np.float64)
+    gate_z = np.asarray(rec["start_gates"][:, 0, 1], np.float64)
+    n = np.floor((3.0 - z0) / 0.1) + 1
+    m = np.array([np.sum(gz - (z + 0.1 * np.arange(k)) > 0.05) for z, gz, k in zip(z0, gate_z, n)])
+    assert m.min() == 0 and m.max() > 5  # gates below and above the start
+    ret = -100.0 - 0.65 * n + 0.5 * m
+    np.testing.assert_allclose(np.asarray(rec["return"]), ret, atol=1e-3)
+    np.testing.assert_array_equal(np.asarray(rec["length"]), n)
+    assert out["reward_per_action"] == pytest.approx(np.mean(ret / n), abs=1e-5)
+    assert out["mean_return"] == pytest.approx(np.mean(ret), abs=1e-3)
+    assert out["mean_episode_length"] == pytest.approx(n.mean())
+    # the recorded trace: (T, N) per step, live until the crash, positions 0.1 m higher a step
+    t = rec["trace"]
+    assert t["pos"].shape == (200, 256, 3) and t["action"].shape == (200, 256, 3)
+    live = np.asarray(t["live"])
+    np.testing.assert_array_equal(live.sum(0), n)
+    steps = np.arange(1, 201)[:, None]
+    z = np.asarray(t["pos"][..., 2], np.float64)
+    np.testing.assert_allclose(np.where(live, z, 0), np.where(live, z0 + 0.1 * steps, 0), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(t["reward"]).sum(0), ret, atol=1e-3)  # frozen after the end: 0
+    np.testing.assert_allclose(np.asarray(t["gates"]), np.broadcast_to(rec["start_gates"], t["gates"].shape))
+    np.testing.assert_array_equal(np.asarray(t["gates_passed"]), 0)
+
+
+def test_summarize_batches_spreads_by_hand():
+    # 9 episodes in 4 batches of 2 (the 9th counts in the means only)
+    success = np.array([1, 1, 0, 0, 1, 0, 1, 1, 1], bool)
+    length = np.array([10, 20, 30, 40, 50, 60, 70, 80, 90], np.float32)
+    results = {"success": success, "outcome": np.where(success, 1, 2), "return": length, "return_eq6": length * 2,
+               "length": length, "gates_passed": np.full(9, 3), "feasible": np.ones(9, bool),
+               "pred_error": np.zeros(9)}
+    out = evaluation.summarize_batches(results, 4)
+    assert out["episodes"] == 9 and out["batches"] == 4
+    assert out["success_rate"] == pytest.approx(6 / 9)
+    assert out["success_rate_std"] == pytest.approx(np.std([1.0, 0.0, 0.5, 1.0]))
+    assert out["mean_episode_length_std"] == pytest.approx(np.std([15, 35, 55, 75]))
+    assert out["reward_per_action"] == pytest.approx(2.0) and out["reward_per_action_std"] == 0.0
+    assert out["ended_boundary_std"] == pytest.approx(np.std([0.0, 1.0, 0.5, 0.0]))
+    assert evaluation.summarize_batches(results, 50)["batches"] == 9  # at most one episode a batch
 
 
 def test_scripted_controller_to_the_gates_succeeds():
     params = dg.EnvParams()
-    out = dg.evaluate(lambda o: steer_to_prediction(o, params), params, jax.random.PRNGKey(1), 512)
-    assert out["success_rate"] > 0.95 and out["ended_success"] == out["success_rate"]
+    out = dg.evaluate(lambda o: steer_to_prediction(o, params), params, jax.random.PRNGKey(1), 256)
+    assert out["success_rate"] > 0.95
+    # every episode ended within max_steps, in exactly one way
+    ended = [out[f"ended_{name}"] for name in dg.env.OUTCOMES[1:]]
+    assert sum(ended) == pytest.approx(1.0) and out["ended_success"] == max(ended)
     assert out["mean_gates_passed"] > 2.9
     assert 0.0 < out["pred_error_m"] < 0.3
     assert set(out) >= {"reward_per_action_std", "mean_return", "feasible_rate", "ended_missed_gate"}
@@ -82,8 +136,16 @@ def make_run(folder: Path, hidden=None) -> Path:
 
 
 def eval_cli(*args, cwd=ROOT):
+    """eval.py from outside, in a fresh process."""
     return subprocess.run([sys.executable, str(ROOT / "eval.py"), *args], capture_output=True, text=True,
                           cwd=cwd, timeout=300)
+
+
+@pytest.fixture
+def eval_main(monkeypatch):
+    """eval.py's main() in this process (its prepare_jax_env changes os.environ: restored)."""
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    return lambda *args: load_cli("eval").main([str(a) for a in args])
 
 
 def assert_one_line_error(res, needle):
@@ -93,11 +155,10 @@ def assert_one_line_error(res, needle):
     assert "Traceback" not in res.stderr
 
 
-def test_eval_cli_sweep_writes_csv_json_png(tmp_path):
+def test_eval_cli_sweep_writes_csv_json_png(tmp_path, eval_main):
     run = make_run(tmp_path / "run")
-    res = eval_cli("--run", str(run), "--sweep", "speed", "--drone-mults", "1", "2", "--gate-mults", "1", "3",
-                   "--episodes", "32")
-    assert res.returncode == 0, res.stderr
+    assert eval_main("--run", run, "--sweep", "speed", "--drone-mults", "1", "2", "--gate-mults", "1", "3",
+                     "--episodes", "32") == 0
     lines = (run / "sweep_speed.csv").read_text().strip().splitlines()
     assert lines[0].startswith("drone_speed_mult,gate_speed_mult,success_rate,success_std")
     assert len(lines) == 1 + 4
@@ -106,31 +167,132 @@ def test_eval_cli_sweep_writes_csv_json_png(tmp_path):
     assert (run / "sweep_speed.png").stat().st_size > 10_000
 
 
-def test_eval_cli_default_is_the_newest_run(tmp_path):
+def test_eval_cli_default_is_the_newest_run(tmp_path, eval_main):
     runs = tmp_path / "runs"
     make_run(runs / "old")
     newest = make_run(runs / "new")
-    res = eval_cli("--runs-dir", str(runs), "--episodes", "32")
-    assert res.returncode == 0, res.stderr
+    assert eval_main("--runs-dir", runs, "--episodes", "32") == 0
     out = json.loads((newest / "eval.json").read_text())
     assert out["runs"] == [str(newest)] and out["episodes"] == 32 and "success_rate_std" in out
     assert not (runs / "old" / "eval.json").exists()
+
+
+def test_eval_cli_across_runs(tmp_path, eval_main, trained_run):
+    """--run a b c: each run evaluated on the same episodes, then the mean and
+    the std across runs (not over episode batches)."""
+    untrained = make_run(tmp_path / "untrained")
+    import shutil
+
+    twin = tmp_path / "twin"
+    shutil.copytree(untrained, twin)
+    assert eval_main("--run", trained_run[0], untrained, twin, "--out", tmp_path, "--episodes", "64") == 0
+    out = json.loads((tmp_path / "eval.json").read_text())
+    per = out["per_run"]
+    assert out["runs"] == [str(trained_run[0]), str(untrained), str(twin)] and len(per) == 3
+    assert out["spread"] == "across runs" and out["episodes"] == 3 * 64 and out["episodes_per_run"] == 64
+    assert per[1] == per[2]  # the same policy on the same episodes
+    rates = [r["success_rate"] for r in per]
+    assert rates[0] > rates[1]  # trained against untrained: the spread is real
+    assert out["success_rate"] == pytest.approx(np.mean(rates))
+    assert out["success_rate_std"] == pytest.approx(np.std(rates))
+    assert out["mean_episode_length_std"] == pytest.approx(np.std([r["mean_episode_length"] for r in per]))
+    # per run: what evaluate gives for that run alone, with the same key
+    alone = dg.evaluate(dg.load_run(untrained).policy, dg.load_run(untrained).env_params, jax.random.PRNGKey(0), 64)
+    assert per[1]["success_rate"] == alone["success_rate"] and per[1]["mean_return"] == alone["mean_return"]
+
+
+def test_figures_from_a_real_run(trained_run, tmp_path):
+    from dronegates_jax import figures
+
+    import shutil
+
+    run = tmp_path / "run"  # the shared run with its last snapshot only (each costs a compile)
+    shutil.copytree(trained_run[0], run)
+    snapshots = sorted((run / "snapshots").glob("step_*.msgpack"), key=lambda p: int(p.stem.split("_")[1]))
+    for p in snapshots[:-1]:
+        p.unlink()
+    paths = figures.write_all(dg.load_run(run), tmp_path / "figures")
+    names = sorted(p.name for p in paths)
+    assert names == ["episode.gif", "fig4_imm_error.png", "fig5_training_curve.png", "fig6_trajectories_3d.png",
+                     "fig7_snapshots.png", "fig8_actions.png"]
+    for p in paths:
+        data = p.read_bytes()
+        assert len(data) > 5_000, p
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" if p.suffix == ".png" else data[:6] == b"GIF89a", p
+
+
+# --- load_run's one-line errors -------------------------------------------------------
+
+
+def write_config(run: Path, change) -> None:
+    config = json.loads((run / "config.json").read_text())
+    change(config)
+    (run / "config.json").write_text(json.dumps(config))
+
+
+def test_load_run_errors_name_what_is_wrong(tmp_path):
+    from flax import serialization
+
+    from dronegates_jax.run_folder import RunError, load_run
+
+    with pytest.raises(RunError, match="does not exist"):
+        load_run(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunError, match="config.json is missing"):
+        load_run(tmp_path / "empty")
+    cases = {
+        "no_spec": (lambda c: c.pop("spec"), "is not a valid run config"),
+        "no_env": (lambda c: c.pop("env_params"), "is not a valid run config"),
+        "invalid_env": (lambda c: c["env_params"].update(gate_radius=0.0),
+                        "config.json: EnvParams: gate_radius must be > 0"),
+        "unknown_env": (lambda c: c["env_params"].update(warp_drive=1.0),
+                        "has unknown env parameters ['warp_drive']; it comes from another version"),
+    }
+    for name, (change, needle) in cases.items():
+        run = make_run(tmp_path / name)
+        write_config(run, change)
+        with pytest.raises(RunError, match=re.escape(needle)):
+            load_run(run)
+    run = make_run(tmp_path / "params")
+    good = (run / "policy.msgpack").read_bytes()
+    raw = serialization.msgpack_restore(good)
+    wrong_keys = {"policy": raw["policy"], "value": raw["value"], "norm": raw["normalizer"]}
+    params_cases = [
+        (serialization.msgpack_serialize(wrong_keys), "does not hold (normalizer, policy, value) parameters"),
+        (serialization.msgpack_serialize([1, 2, 3]), "does not hold (normalizer, policy, value) parameters"),
+        (pickle.dumps({"policy": np.zeros(3)}), "not a readable msgpack parameter file (ExtraData)"),
+    ]
+    layer = sorted(raw["value"]["params"])[-1]
+    del raw["value"]["params"][layer]
+    params_cases.append((serialization.msgpack_serialize(raw), f"does not match config.json's network (missing "
+                                                               f"['/value/params/{layer}/"))
+    for data, needle in params_cases:
+        (run / "policy.msgpack").write_bytes(data)
+        with pytest.raises(RunError, match=re.escape(needle)):
+            load_run(run)
+    # summary.json is optional: a corrupt one loads the run without it
+    (run / "policy.msgpack").write_bytes(good)
+    (run / "summary.json").write_text('{"success_rate": 0.5')
+    assert load_run(run).summary is None
+    (run / "summary.json").write_text('{"success_rate": 0.5}')
+    assert load_run(run).summary == {"success_rate": 0.5}
 
 
 @pytest.mark.parametrize("case,needle", [
     ("no_runs", "no runs yet"),
     ("missing_params", "policy.msgpack is missing"),
     ("corrupt_params", "not a readable msgpack"),
-    ("pickle_params", "policy.msgpack"),
+    ("pickle_params", "not a readable msgpack parameter file (ExtraData)"),
     ("wrong_shapes", "has shape"),
     ("corrupt_config", "not a valid run config"),
 ])
-def test_eval_cli_bad_run_folders(tmp_path, case, needle):
+def test_eval_cli_bad_run_folders(tmp_path, case, needle, capsys, eval_main):
     run = tmp_path / "runs" / "r"
     if case == "no_runs":
         (tmp_path / "runs").mkdir()
-        res = eval_cli("--runs-dir", str(tmp_path / "runs"))
-        return assert_one_line_error(res, needle)
+        line = one_error_line(capsys, lambda: eval_main("--runs-dir", tmp_path / "runs"))
+        assert needle in line, line
+        return
     make_run(run, hidden=(32, 32) if case == "wrong_shapes" else None)
     if case == "missing_params":
         (run / "policy.msgpack").unlink()
@@ -141,7 +303,8 @@ def test_eval_cli_bad_run_folders(tmp_path, case, needle):
         (run / "policy.msgpack").write_bytes(pickle.dumps({"policy": np.zeros(3)}))
     if case == "corrupt_config":
         (run / "config.json").write_text("{not json")
-    assert_one_line_error(eval_cli("--run", str(run)), needle)
+    line = one_error_line(capsys, lambda: eval_main("--run", run))
+    assert needle in line, line
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -150,13 +313,17 @@ def test_eval_cli_bad_run_folders(tmp_path, case, needle):
     (["--sweep", "speed", "--gate-mults", "1", "-2"], "must be > 0"),
     (["--episodes", "0"], "--episodes must be a positive"),
 ])
-def test_eval_cli_bad_flags(tmp_path, args, needle):
+def test_eval_cli_bad_flags(tmp_path, args, needle, capsys, eval_main):
     run = make_run(tmp_path / "r")
-    assert_one_line_error(eval_cli("--run", str(run), *args), needle)
+    line = one_error_line(capsys, lambda: eval_main("--run", run, *args))
+    assert needle in line, line
 
 
-def test_eval_cli_unwritable_out(tmp_path):
+def test_eval_cli_errors_from_outside(tmp_path):
+    """From a fresh process: exit 2, one line, no traceback (an unwritable --out, a corrupt run)."""
     run = make_run(tmp_path / "r")
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     assert_one_line_error(eval_cli("--run", str(run), "--out", str(blocker / "sub")), "is not writable")
+    (run / "policy.msgpack").write_bytes(b"\x00" * 7)
+    assert_one_line_error(eval_cli("--run", str(run)), "not a readable msgpack")

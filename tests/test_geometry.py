@@ -1,12 +1,13 @@
 """Hand-computed cases of the boundary and swept gate tests."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
 
-BOX = jnp.array([10.0, 5.0, 3.0])
+BOX = np.array([10.0, 5.0, 3.0], np.float32)  # NumPy: importing a test module starts no JAX backend
 
 
 @pytest.mark.parametrize("pos,inside", [
@@ -57,4 +58,20 @@ def test_radius_boundary_and_no_crossing_cases():
     assert cross((3.4, 2.5, 1.5), (3.4, 2.5, 1.5)) == (False, False)  # hovering
     assert cross((3.4, 2.5, 1.5), (3.5, 2.5, 1.5)) == (True, True)  # touching the plane counts once
     assert cross((3.5, 2.5, 1.5), (3.7, 2.5, 1.5)) == (False, False)  # ...and not again
-    assert np.isfinite(gate_crossing(jnp.zeros(3), jnp.zeros(3), jnp.zeros(2), jnp.zeros(2), 0.0, 0.5)[0])
+
+
+
+def test_a_segment_that_does_not_cross_divides_by_nothing():
+    # hovering on the plane: dx = 0; the crossing fraction must not be computed from it
+    # (a 0 / 0 there would be a NaN: jax_debug_nans raises on one)
+    with jax.debug_nans(True):
+        for p in [(3.5, 2.5, 1.5), (0.0, 0.0, 0.0)]:
+            c, ps = gate_crossing(jnp.array(p), jnp.array(p), jnp.zeros(2), jnp.zeros(2), jnp.float32(p[0]), 0.5)
+            assert (bool(c), bool(ps)) == (False, False)
+
+
+def test_inside_boundaries_is_per_position_over_a_batch():
+    pos = np.array([[5.0, 2.5, 1.5], [5.0, 5.5, 1.5], [0.0, 0.0, 0.0], [-0.1, 1.0, 1.0]], np.float32)
+    np.testing.assert_array_equal(np.asarray(is_inside_boundaries(pos, BOX)), [True, False, True, False])
+    grid = np.broadcast_to(pos, (2, 4, 3))  # any leading shape
+    assert np.asarray(is_inside_boundaries(grid, BOX)).shape == (2, 4)

@@ -70,10 +70,16 @@ def test_bad_parameters_are_rejected():
 
 
 @pytest.mark.sb3
-def test_sb3_ppo_learns_on_it():
+def test_sb3_ppo_trains_on_it():
+    """SB3's PPO runs its learn() loop on the env (the bench extra only; skipped
+    without stable-baselines3, as in CI): it collects the steps it was asked
+    for through reset/step and its policy acts inside the action space. Whether
+    SB3 learns the course is benchmarks/bench_vs_sb3.py's question, not a test's."""
     sb3 = pytest.importorskip("stable_baselines3")
     model = sb3.PPO("MlpPolicy", gym.make("DroneGates-v0"), n_steps=256, batch_size=64, n_epochs=2, seed=0,
                     verbose=0)
     model.learn(total_timesteps=512)
-    action, _ = model.predict(np.zeros(dg.OBS_SIZE, np.float32), deterministic=True)
-    assert action.shape == (3,)
+    assert model.num_timesteps == 512
+    obs, _ = gym.make("DroneGates-v0").reset(seed=3)
+    action, _ = model.predict(obs, deterministic=True)
+    assert action.shape == (3,) and model.action_space.contains(np.clip(action, -1, 1).astype(np.float32))

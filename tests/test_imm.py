@@ -220,3 +220,103 @@ def test_covariances_stay_symmetric_positive_definite_in_float32():
         assert np.all(np.linalg.eigvalsh(covs[1]) > 0)
         assert np.all(np.linalg.eigvalsh(covs[0][:4, :4]) > 0)
     assert np.all(np.isfinite(np.asarray(state.means)))
+
+
+def hand_matrices(kind, dt, q):
+    """F and Q of one model written out (eq. 12-13; Q from filterpy's
+    Q_discrete_white_noise), per axis then over [y, z, vy, vz, ay, az]."""
+    from filterpy.common import Q_discrete_white_noise
+
+    if kind == "cv":
+        F3 = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+        Q3 = np.zeros((3, 3))
+        Q3[:2, :2] = Q_discrete_white_noise(dim=2, dt=dt, var=q)
+    else:  # ca
+        F3 = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        Q3 = Q_discrete_white_noise(dim=3, dt=dt, var=q)
+    return np.kron(F3, np.eye(2)), np.kron(Q3, np.eye(2))
+
+
+@pytest.mark.parametrize("dt", [0.5, 2.0])
+def test_model_matrices_are_the_papers_at_any_time_step(dt):
+    cfg = config64(dt=np.float64(dt))
+    F, Q, H, R = (np.asarray(a) for a in imm.model_matrices(cfg))
+    for i, kind in enumerate(cfg.models):
+        F_hand, Q_hand = hand_matrices(kind, dt, float(cfg.process_noise[i]))
+        np.testing.assert_allclose(F[i], F_hand, atol=1e-15)
+        np.testing.assert_allclose(Q[i], Q_hand, rtol=1e-12, atol=1e-18)
+    np.testing.assert_array_equal(H, np.eye(2, 6))
+    np.testing.assert_allclose(R, 0.05**2 * np.eye(2))
+
+
+def test_matches_filterpy_with_its_own_matrices_at_half_a_second(jit_step):
+    """The fused kernels against filterpy driven by hand-written F and filterpy's
+    Q (not the project's model_matrices), at dt = 0.5 s, measurements missing now and then."""
+    dt = 0.5
+    cfg = config64(dt=np.float64(dt))
+    _, zs = manoeuvring_track(7, 80, 0.05)
+    state = imm.init(jnp.asarray(zs[0]), cfg)
+    filters = []
+    for i, kind in enumerate(cfg.models):
+        kf = KalmanFilter(dim_x=6, dim_z=2)
+        kf.F, kf.Q = hand_matrices(kind, dt, float(cfg.process_noise[i]))
+        kf.H, kf.R = np.eye(2, 6), 0.05**2 * np.eye(2)
+        kf.x, kf.P = np.array(state.means[i]), np.array(state.covs[i])
+        filters.append(kf)
+    ref = IMMEstimator(filters, np.array(state.mode_probs), np.array(cfg.transition))
+    for t, z in enumerate(zs[1:]):
+        ref.predict()
+        present = t % 5 != 4
+        if present:
+            ref.update(z)
+        else:
+            ref.mu = ref.cbar.copy()
+            ref._compute_mixing_probabilities()
+        state = jit_step(state, jnp.asarray(z), cfg, present)
+        for i, f in enumerate(ref.filters):
+            np.testing.assert_allclose(np.asarray(state.means[i]), f.x, atol=TOL)
+            np.testing.assert_allclose(np.asarray(state.covs[i]), f.P, atol=TOL)
+        np.testing.assert_allclose(np.asarray(state.mode_probs), ref.mu, atol=TOL)
+    # the frozen look-ahead at dt 0.5: each model's hand F to the k-th power
+    F = [hand_matrices(kind, dt, 0.0)[0] for kind in cfg.models]
+    frozen = cfg.replace(prediction="frozen")
+    for k in [1, 6]:
+        expect = sum(float(state.mode_probs[i]) * (np.linalg.matrix_power(F[i], k) @ np.asarray(state.means[i]))[:2]
+                     for i in range(2))
+        np.testing.assert_allclose(np.asarray(imm.predict(state, k, frozen)), expect, atol=1e-9)
+
+
+def test_reflection_off_the_bounds_by_hand():
+    # y left the top (3.5) by 0.5, z the bottom (0.5) by 0.3: both mirrored back,
+    # their velocities and accelerations negated, the covariance through the same signs
+    lo, hi = jnp.asarray([0.5, 0.5]), jnp.asarray([3.5, 2.5])
+    m = jnp.asarray([4.0, 0.2, 0.3, -0.2, 0.01, 0.02])
+    A = np.arange(36.0).reshape(6, 6) / 36
+    P = jnp.asarray(A @ A.T + np.eye(6))
+    m2, P2 = imm._reflect(m, P, lo, hi)
+    np.testing.assert_allclose(np.asarray(m2), [3.0, 0.8, -0.3, 0.2, -0.01, -0.02], atol=1e-12)
+    D = np.diag([-1.0, -1.0, -1.0, -1.0, -1.0, -1.0])
+    np.testing.assert_allclose(np.asarray(P2), D @ np.asarray(P) @ D, atol=1e-12)
+    # only y out: only y's entries flip sign
+    m3, P3 = imm._reflect(jnp.asarray([4.0, 1.0, 0.3, -0.2, 0.01, 0.02]), P, lo, hi)
+    np.testing.assert_allclose(np.asarray(m3), [3.0, 1.0, -0.3, -0.2, -0.01, 0.02], atol=1e-12)
+    D = np.diag([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(P3), D @ np.asarray(P) @ D, atol=1e-12)
+    # inside: unchanged
+    m4, P4 = imm._reflect(jnp.asarray([2.0, 1.0, 0.3, -0.2, 0.01, 0.02]), P, lo, hi)
+    np.testing.assert_allclose(np.asarray(m4), [2.0, 1.0, 0.3, -0.2, 0.01, 0.02])
+    np.testing.assert_allclose(np.asarray(P4), np.asarray(P))
+
+
+def test_a_bounded_filter_predicts_the_bounce():
+    # one constant-velocity model 0.1 m below the top (3.5 m), 0.2 m/s up, dt 1 s, no
+    # measurement: the prior would be 0.1 m above the wall; it is mirrored to 0.1 m below,
+    # moving down
+    cfg = imm.IMMConfig.cv_only(q=1e-4, meas_std=np.float64(0.05), init_std=np.array([0.5, 0.05, 0.01]),
+                                dt=np.float64(1.0), bounds=(np.array([0.5, 0.5]), np.array([3.5, 2.5])))
+    state = imm.init(jnp.asarray([3.4, 1.0]), cfg)
+    state = state.replace(means=state.means.at[0, 2].set(0.2))
+    after = imm.step(state, jnp.asarray([0.0, 0.0]), cfg, False)
+    np.testing.assert_allclose(np.asarray(after.means[0]), [3.4, 1.0, -0.2, 0.0, 0.0, 0.0], atol=1e-12)
+    unbounded = imm.step(state, jnp.asarray([0.0, 0.0]), cfg.replace(bounds=None), False)
+    np.testing.assert_allclose(np.asarray(unbounded.means[0]), [3.6, 1.0, 0.2, 0.0, 0.0, 0.0], atol=1e-12)

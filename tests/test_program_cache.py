@@ -59,6 +59,57 @@ def test_what_changes_the_program_changes_the_key_or_the_signature(tmp_path):
     assert ProgramCache(tmp_path).load("f", {})[0] == signature(other)
 
 
+def test_the_environment_digest_covers_source_flags_and_jax_configuration(tmp_path, monkeypatch):
+    """An old executable must never run after a change of this package's
+    source, XLA_FLAGS or a JAX option: each changes the digest every key holds."""
+    import shutil
+    from pathlib import Path
+
+    import dronegates_jax.program_cache as pc
+
+    base = pc.environment_digest()
+    assert pc.environment_digest() == base
+    package = tmp_path / "dronegates_jax"
+    shutil.copytree(Path(pc.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+    assert pc.environment_digest(package) == base  # the same source
+    env = package / "env.py"
+    env.write_bytes(env.read_bytes().replace(b"_TINY = 1e-6", b"_TINY = 1e-7"))
+    assert pc.environment_digest(package) != base  # one constant changed
+    (package / "env.py").unlink()
+    assert pc.environment_digest(package) != base  # a module gone
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
+    assert pc.environment_digest() != base
+    monkeypatch.undo()
+    assert pc.environment_digest() == base
+    precision = jax.config.values["jax_default_matmul_precision"]
+    try:
+        jax.config.update("jax_default_matmul_precision", "highest")
+        assert pc.environment_digest() != base
+    finally:
+        jax.config.update("jax_default_matmul_precision", precision)
+    # the cache's own options do not change what is compiled: the same digest
+    cache_dir = jax.config.values["jax_compilation_cache_dir"]
+    try:
+        jax.config.update("jax_compilation_cache_dir", str(tmp_path / "elsewhere"))
+        assert pc.environment_digest() == base
+    finally:
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+
+
+def test_compiler_options_are_part_of_the_key(tmp_path):
+    options = {"xla_backend_optimization_level": 1}
+    ProgramCache(tmp_path).compiled("f", f, ARGS, {}, compiler_options=options)
+    assert len(list(tmp_path.glob("f-*.bin"))) == 1
+    assert ProgramCache(tmp_path).load("f", {}) is None  # not the program of XLA's defaults
+    assert ProgramCache(tmp_path).load("f", {}, {"xla_backend_optimization_level": 2}) is None
+    cache = ProgramCache(tmp_path)
+    program = cache.compiled("f", f, ARGS, {}, compiler_options=options)
+    assert (cache.hits, cache.misses) == (1, 0) and same(program(*ARGS), f(*ARGS))
+    plain = ProgramCache(tmp_path)
+    plain.compiled("f", f, ARGS, {})
+    assert (plain.hits, plain.misses) == (0, 1) and len(list(tmp_path.glob("f-*.bin"))) == 2
+
+
 def test_weak_and_strong_types_share_one_program(tmp_path):
     """A fresh env state has a weak-typed leaf that the same state restored from
     a trainer state has not: a resumed run must load the fresh run's programs."""
@@ -77,7 +128,9 @@ def test_an_unreadable_file_is_compiled_again_and_replaced(tmp_path):
     path.write_bytes(b"not a program")
     cache = ProgramCache(tmp_path)
     assert same(cache.compiled("f", f, ARGS, {})(*ARGS), f(*ARGS)) and cache.misses == 1
-    assert ProgramCache(tmp_path).compiled("f", f, ARGS, {}) is not None and path.read_bytes() != b"not a program"
+    assert path.read_bytes() != b"not a program"  # replaced by a program that loads and computes f
+    again = ProgramCache(tmp_path)
+    assert same(again.compiled("f", f, ARGS, {})(*ARGS), f(*ARGS)) and (again.hits, again.misses) == (1, 0)
 
 
 @pytest.mark.parametrize("prefetch", [False, True])
@@ -227,7 +280,7 @@ def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, 
 
     script = SCRIPT.format(tests=str(Path(__file__).parent), xla=str(tmp_path / "xla"),
                            programs=str(tmp_path / "programs"))
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"}
     lines = []
     for _ in range(3):  # 1: compiles; 2 and 3: load, with the persistent cache warm
         res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)

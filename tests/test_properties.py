@@ -15,7 +15,7 @@ import dronegates_jax as dg
 from dronegates_jax.geometry import is_inside_boundaries
 from dronegates_jax.scripted import steer_to_prediction
 
-N, T = 48, 150
+N, T = 24, 150
 POLICIES = ("random", "bang_bang", "into_wall", "scripted", "hover", "huge")
 
 

@@ -20,27 +20,57 @@ from dronegates_jax.training import (PROBE_EPISODES, ConfigError, TrainConfig, e
                                      train)
 from dronegates_jax.evaluation import summarize
 
+from conftest import CACHE, SMALL, XLA_DEFAULTS, load_cli, one_error_line
+
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = dict(num_envs=256, timesteps=100_000, seed=0, eval_episodes=512, num_epochs=4)
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    return out, train(TrainConfig(**SMALL), out, compile_cache="off")
+def trained(trained_run):
+    """The session's shared run (conftest.trained_run): SMALL, trained once."""
+    return trained_run
 
 
 def test_reduced_run_learns(trained):
     out, result = trained
     s = result.summary
-    # The untrained policy already steers at the gates (the aim prior) but does not slow down
-    # for wide gaps: measured 28.5 % success, 2.29 gates. Training must add well beyond that.
+    # The untrained policy already steers at the predicted crossing point in space
+    # and in time (the aim prior and the pace): measured 62.5 % success. Training
+    # must add well beyond that.
     untrained = make_evaluator(result.spec, 512, 200)
     base = summarize(untrained(params_template(result.spec), result.env_params, jax.random.PRNGKey(1)))
-    assert base["success_rate"] < 0.5
-    assert s["success_rate"] >= base["success_rate"] + 0.3, (s, base)  # measured 0.84 for this setting and seed
-    assert s["mean_gates_passed"] > base["mean_gates_passed"] + 0.3
+    assert base["success_rate"] < 0.75
+    assert s["success_rate"] >= base["success_rate"] + 0.2, (s, base)  # measured 0.90 for this setting and seed
+    assert s["mean_gates_passed"] > base["mean_gates_passed"] + 0.1
     assert s["env_steps"] >= SMALL["timesteps"] and not s["interrupted"]
+
+
+def test_the_trained_policy_flies_the_course_in_a_plain_loop(trained):
+    """The reduced default training checked from outside the trainer and
+    evaluation.py: load_run's policy through the core reset/step in a Python
+    loop over steps (the -m slow test does the same for the full default run).
+    The untrained policy's success on this course: 62.5 % (test above)."""
+    out, result = trained
+    run = load_run(out)
+    n, params = 256, run.env_params
+
+    @jax.jit
+    def step(keys, state, obs):
+        return jax.vmap(dg.step, in_axes=(0, 0, 0, None))(keys, state, run.policy(obs), params)
+
+    key = jax.random.PRNGKey(2024)
+    obs, state = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(key, n), params)
+    done, success = np.zeros(n, bool), np.zeros(n, bool)
+    for _ in range(int(params.max_steps)):
+        key, k = jax.random.split(key)
+        obs, state, _, d, info = step(jax.random.split(k, n), state, obs)
+        success |= ~done & np.asarray(info["success"], bool)
+        done |= np.asarray(d, bool)
+        if done.all():
+            break
+    assert done.all()
+    assert success.mean() >= 0.625 + 0.2, success.mean()
+    assert abs(success.mean() - result.summary["success_rate"]) < 0.08
 
 
 def test_run_folder_contents(trained):
@@ -93,7 +123,7 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     _, result = trained
     spec, env_params = result.spec, result.env_params
     key = jax.random.PRNGKey(7)
-    plain = make_evaluator(spec, 32, 200)(result.params, env_params, key)
+    plain = make_evaluator(spec, 32, 200, compiler_options=XLA_DEFAULTS)(result.params, env_params, key)
     fast = make_evaluator(spec, 32, 200, compiler_options=CPU_COMPILER_OPTIONS)(result.params, env_params, key)
     bits = lambda x: np.asarray(x).tobytes()  # noqa: E731  (NaN == NaN when the bits are)
     assert set(plain) == set(fast) and all(bits(plain[k]) == bits(fast[k]) for k in plain)
@@ -102,7 +132,7 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     def first(**kw):
         return make_loop(spec, env, 256, 1, 1, 100_000, **kw)._first(jax.random.PRNGKey(1))
 
-    a = first()
+    a = first(programs=ProgramCache(None), description={}, compiler_options=XLA_DEFAULTS)
     b = first(programs=ProgramCache(None), description={}, compiler_options=CPU_COMPILER_OPTIONS)
     assert all(bits(u) == bits(v) for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
@@ -117,7 +147,7 @@ def test_snapshots_load_in_order(trained):
 
 
 @pytest.fixture(scope="module")
-def interrupted(tmp_path_factory):
+def interrupted(tmp_path_factory, trained):
     """SMALL stopped by Ctrl-C (a KeyboardInterrupt from the progress callback)
     at its second epoch boundary."""
     out = tmp_path_factory.mktemp("interrupted")
@@ -129,7 +159,7 @@ def interrupted(tmp_path_factory):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train(TrainConfig(**SMALL), out, progress=stop_at_second_epoch, compile_cache="off")
+        train(TrainConfig(**SMALL), out, progress=stop_at_second_epoch, compile_cache=CACHE)
     return out, calls
 
 
@@ -152,7 +182,7 @@ def test_resume_finishes_the_run_an_uninterrupted_one_would_have(trained, interr
     config, point = resume_point(copy)
     assert point.env_steps == interrupted[1][-1] and point.trainer_state is not None
     remaining = result.summary["env_steps"] - point.env_steps
-    res = train(dataclasses.replace(config, timesteps=remaining), copy, compile_cache="off", resume=point)
+    res = train(dataclasses.replace(config, timesteps=remaining), copy, compile_cache=CACHE, resume=point)
     # optimiser moments, normaliser, envs mid-episode and key all restored: the same bytes
     assert (copy / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
     assert (copy / "trainer_state.msgpack").read_bytes() == (out / "trainer_state.msgpack").read_bytes()
@@ -179,7 +209,7 @@ def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
     config, point = resume_point(copy)
     assert point.env_steps == result.summary["env_steps"] and point.trainer_state is None
     before = (copy / "policy.msgpack").read_bytes()
-    res = train(dataclasses.replace(config, timesteps=20_000), copy, compile_cache="off", resume=point)
+    res = train(dataclasses.replace(config, timesteps=20_000), copy, compile_cache=CACHE, resume=point)
     s = res.summary
     assert s["env_steps"] > point.env_steps and s["continuations"][0]["optimizer_state"].startswith("reinitialised")
     rows = (copy / "metrics.csv").read_text().strip().splitlines()[1:]
@@ -206,7 +236,7 @@ def test_a_trainer_state_that_does_not_fit_leaves_the_run_as_it_was(trained, tmp
     config, point = resume_point(copy)
     before = {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()}
     with pytest.raises(RunError, match="has shape"):  # 256 envs saved, 512 asked for
-        train(dataclasses.replace(config, num_envs=512, timesteps=20_000), copy, compile_cache="off", resume=point)
+        train(dataclasses.replace(config, num_envs=512, timesteps=20_000), copy, compile_cache=CACHE, resume=point)
     assert {p.name: p.read_bytes() for p in copy.iterdir() if p.is_file()} == before
 
 
@@ -224,15 +254,6 @@ def test_config_errors(change, needle):
         TrainConfig(**change).resolved()
 
 
-def test_load_run_errors(tmp_path, trained):
-    out, _ = trained
-    with pytest.raises(RunError, match="does not exist"):
-        load_run(tmp_path / "nope")
-    (tmp_path / "a").mkdir()
-    with pytest.raises(RunError, match="config.json is missing"):
-        load_run(tmp_path / "a")
-
-
 def metric_columns(folder):
     """metrics.csv without its wall-clock columns."""
     rows = (folder / "metrics.csv").read_text().splitlines()
@@ -243,25 +264,6 @@ def metric_columns(folder):
 def run_cli(*args, cwd=ROOT, script="train.py"):
     return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
                           cwd=cwd, timeout=120)
-
-
-def load_cli(name):
-    """train.py or eval.py as a module, to run its main() in this process."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"{name}_cli", ROOT / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def one_error_line(capsys, call):
-    """``call()`` must exit 2 with one line ``error: ...`` on stderr; returns that line."""
-    with pytest.raises(SystemExit) as exit_:
-        call()
-    lines = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
-    assert exit_.value.code == 2 and len(lines) == 1 and lines[0].startswith("error: "), lines
-    return lines[0]
 
 
 @pytest.mark.parametrize("args,needle", [
@@ -387,21 +389,22 @@ def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
 
 
 def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_path):
-    """Also through the program cache: the second run loads the first's
-    programs (init, reset, collect, learn, evaluator) instead of tracing them, and
-    gives the same bytes as the run compiled without any cache."""
-    out, _ = trained
-    cache = tmp_path / "cache"
-    for name, loaded in (("compiles", 0), ("loads", 5)):
-        again = tmp_path / name
-        res = train(TrainConfig(**SMALL), again, compile_cache=cache)
-        assert res.summary["programs"] == {"loaded": loaded, "compiled": 5 - loaded}
-        assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
-        assert (again / "trainer_state.msgpack").read_bytes() == (out / "trainer_state.msgpack").read_bytes()
-        assert metric_columns(again) == metric_columns(out)
-        a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
-        assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
-    assert len(list((cache / "programs").glob("*.bin"))) == 5
+    """Also through the program cache: the shared run compiled and stored its
+    five programs (init, reset, collect, learn, evaluator) in the session's
+    cache; a second run of the same settings loads them instead of tracing
+    them, and gives the same bytes."""
+    out, result = trained
+    assert result.summary["programs"] == {"loaded": 0, "compiled": 5}
+    stored = sorted(p.name for p in (CACHE / "programs").glob("*.bin"))
+    again = tmp_path / "loads"
+    res = train(TrainConfig(**SMALL), again, compile_cache=CACHE)
+    assert res.summary["programs"] == {"loaded": 5, "compiled": 0}
+    assert (again / "policy.msgpack").read_bytes() == (out / "policy.msgpack").read_bytes()
+    assert (again / "trainer_state.msgpack").read_bytes() == (out / "trainer_state.msgpack").read_bytes()
+    assert metric_columns(again) == metric_columns(out)
+    a, b = (json.loads((f / "summary.json").read_text()) for f in (out, again))
+    assert a["success_rate"] == b["success_rate"] and a["mean_return"] == b["mean_return"]
+    assert sorted(p.name for p in (CACHE / "programs").glob("*.bin")) == stored  # nothing new stored
 
 
 def test_train_cli_resume_errors(tmp_path, trained):

@@ -43,3 +43,16 @@ def test_env_online_stats_equal_offline_analysis():
     off = trajectory.analyse(np.stack(positions), 1.0)
     np.testing.assert_allclose(info["peak_accel"], off["peak_accel"], rtol=1e-4)
     np.testing.assert_allclose(info["rms_jerk"], off["rms_jerk"], rtol=1e-4)
+
+
+def test_hand_computed_path_at_half_a_second():
+    # The same shape of path at dt 0.5 s: 0.05 m steps are 0.1 m/s; accel 0.2, 0, -0.4 m/s^2
+    # (peak 0.4); jerk 0.4, -0.4, -0.8 m/s^3: rms sqrt((0.16 + 0.16 + 0.64) / 3)
+    pos = np.array([[0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [0.05, 0, 0]], np.float32)
+    out = trajectory.analyse(pos, 0.5, max_accel=0.45, max_jerk_rms=0.6)
+    np.testing.assert_allclose(out["peak_accel"], 0.4, rtol=1e-5)
+    np.testing.assert_allclose(out["rms_jerk"], np.sqrt(0.96 / 3), rtol=1e-5)
+    np.testing.assert_allclose(out["path_length"], 0.15, rtol=1e-5)
+    assert bool(out["feasible"])
+    assert not bool(trajectory.analyse(pos, 0.5, max_accel=0.35, max_jerk_rms=0.6)["feasible"])
+    assert not bool(trajectory.analyse(pos, 0.5, max_accel=0.45, max_jerk_rms=0.5)["feasible"])
