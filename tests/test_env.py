@@ -588,3 +588,39 @@ def test_pace_is_clipped_to_full_speed_and_to_zero_past_the_plane():
     # past the active gate's plane (a hand-made state): no x distance left, pace 0
     s = hand_state(p, (4.2, 3.0, 2.0), gate_yz=((3.0, 2.0), (3.0, 2.0)))
     assert observe(s, p)[19] == 0.0
+
+
+# --- what step reports, by hand ------------------------------------------------------------
+
+
+def test_actions_are_clipped_and_the_path_length_adds_up():
+    p = static_params(dt=0.5)
+    s = hand_state(p, (1.0, 2.5, 1.5))
+    _, s1, *_ = step_once(s, [5.0, -3.0, 0.5], p)  # clipped to (1, -1, 0.5): 0.5 s at (0.15, -0.1, 0.05) m/s
+    np.testing.assert_allclose(s1.pos, [1.075, 2.45, 1.525], atol=1e-6)
+    _, s2, *_ = step_once(s1, [0.0, 0.0, -1.0], p)
+    assert float(s2.path_length) == pytest.approx(0.5 * np.sqrt(0.15**2 + 0.1**2 + 0.05**2) + 0.05, abs=1e-6)
+    assert int(s2.steps) == 2
+
+
+def test_a_miss_that_also_leaves_the_box_is_a_missed_gate():
+    p = static_params()
+    s = hand_state(p, (3.45, 4.95, 1.5))  # crosses the plane 2.5 m off the centre, ends at y 5.05
+    _, _, r, done, info = step_once(s, [1.0, 1.0, 0.0], p)
+    assert bool(done) and bool(info["crashed"]) and bool(info["terminated"]) and not bool(info["truncated"])
+    assert int(info["outcome"]) == env_lib.MISSED_GATE
+    assert float(r) == pytest.approx(-100.0 - 0.65, abs=1e-5)  # one collision, no forward term (moving away)
+
+
+def test_prediction_error_of_a_stale_measurement_by_hand():
+    # obs_mode none predicts the gate stays where it was seen; the gate bounces at
+    # 0.03 m/s in +y. The drone hovers 0.7 m before the plane: the crossing time
+    # is x's, 0.7 / 0.15 = 4.7 -> 5 steps, when the gate is 0.15 m further on.
+    p = static_params(obs_mode="none", pattern_probs=(0.0, 1.0, 0.0, 0.0, 0.0))
+    s = hand_state(p, (2.8, 2.5, 1.5))
+    g = s.gates.replace(pattern=jnp.full(3, gates_lib.BOUNCE, jnp.int32), unit=jnp.asarray([[1.0, 0.0]] * 3))
+    _, s1, _, _, info = step_once(s.replace(gates=g), HOVER, p)  # the gate moves to 2.53, is measured there
+    assert float(info["horizon"]) == 5.0
+    assert float(info["pred_error"]) == pytest.approx(0.03 * 5, abs=1e-5)
+    truth = np.array([2.53 + 0.15, 1.5])
+    assert float(info["pred_error_rel"]) == pytest.approx(0.15 / np.linalg.norm(truth), abs=1e-5)

@@ -87,20 +87,27 @@ def test_missing_measurement_is_prediction_only(jit_step):
     cfg = config64()
     _, zs = manoeuvring_track(3, 60, 0.05)
     state = imm.init(jnp.asarray(zs[0]), cfg)
-    ref = filterpy_twin(state, cfg)
-    for t, z in enumerate(zs[1:]):
+    follow_filterpy(filterpy_twin(state, cfg), state, zs[1:], cfg, jit_step, missing_every=3)
+
+
+def follow_filterpy(ref, state, zs, cfg, step, missing_every):
+    """Steps the filter and filterpy's ``ref`` on ``zs``, every ``missing_every``-th
+    measurement missing, and checks every model's mean and covariance and the
+    mode probabilities after each step; returns the filter's last state."""
+    for t, z in enumerate(zs):
         ref.predict()
-        present = t % 3 != 2
+        present = t % missing_every != missing_every - 1
         if present:
             ref.update(z)
         else:  # filterpy leaves mu at its prior (before update it equals mu); cbar is the predicted one
             ref.mu = ref.cbar.copy()
             ref._compute_mixing_probabilities()
-        state = jit_step(state, jnp.asarray(z), cfg, present)
+        state = step(state, jnp.asarray(z), cfg, present)
         for i, f in enumerate(ref.filters):
             np.testing.assert_allclose(np.asarray(state.means[i]), f.x, atol=TOL)
             np.testing.assert_allclose(np.asarray(state.covs[i]), f.P, atol=TOL)
         np.testing.assert_allclose(np.asarray(state.mode_probs), ref.mu, atol=TOL)
+    return state
 
 
 def test_identical_models_equal_single_kalman_filter(jit_step):
@@ -264,19 +271,7 @@ def test_matches_filterpy_with_its_own_matrices_at_half_a_second(jit_step):
         kf.x, kf.P = np.array(state.means[i]), np.array(state.covs[i])
         filters.append(kf)
     ref = IMMEstimator(filters, np.array(state.mode_probs), np.array(cfg.transition))
-    for t, z in enumerate(zs[1:]):
-        ref.predict()
-        present = t % 5 != 4
-        if present:
-            ref.update(z)
-        else:
-            ref.mu = ref.cbar.copy()
-            ref._compute_mixing_probabilities()
-        state = jit_step(state, jnp.asarray(z), cfg, present)
-        for i, f in enumerate(ref.filters):
-            np.testing.assert_allclose(np.asarray(state.means[i]), f.x, atol=TOL)
-            np.testing.assert_allclose(np.asarray(state.covs[i]), f.P, atol=TOL)
-        np.testing.assert_allclose(np.asarray(state.mode_probs), ref.mu, atol=TOL)
+    state = follow_filterpy(ref, state, zs[1:], cfg, jit_step, missing_every=5)
     # the frozen look-ahead at dt 0.5: each model's hand F to the k-th power
     F = [hand_matrices(kind, dt, 0.0)[0] for kind in cfg.models]
     frozen = cfg.replace(prediction="frozen")

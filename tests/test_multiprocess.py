@@ -23,6 +23,7 @@ import pytest
 from flax import serialization
 
 import dronegates_jax as dg
+from conftest import FAST_COMPILE
 
 ROOT = Path(__file__).resolve().parents[1]
 EPOCH_STEPS = 1600  # 5 training steps of 64 envs x 5 steps x 1 batch of the fast preset
@@ -241,9 +242,12 @@ def test_two_processes_average_the_gradients_as_one_process_with_two_devices(wor
     """Brax's multi-device PPO (pmap, pmean of the gradients, psum of the
     normaliser) on one process with two devices, against two processes with
     one each, given the same keys: the same parameters, bit for bit."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "TF_CPP_MIN_LOG_LEVEL": "3"}
+    # both sides at XLA's default optimisation: compiled at conftest's faster
+    # level 1 the two paths differed in the last bit of 7 of 16 numbers (measured)
+    flags = os.environ.get("XLA_FLAGS", "").replace(FAST_COMPILE, "").strip()
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "TF_CPP_MIN_LOG_LEVEL": "3", "XLA_FLAGS": flags}
     one = subprocess.run([sys.executable, "-c", ALIGNED, "one"], capture_output=True, text=True, timeout=300,
-                         env={**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+                         env={**env, "XLA_FLAGS": f"{flags} --xla_force_host_platform_device_count=2"})
     assert one.returncode == 0, one.stderr[-2000:]
     address = f"127.0.0.1:{free_port()}"
     procs = [subprocess.Popen([sys.executable, "-c", ALIGNED, "two", address, str(i)], stdout=subprocess.PIPE,

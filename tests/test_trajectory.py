@@ -49,10 +49,9 @@ def test_hand_computed_path_at_half_a_second():
     # The same shape of path at dt 0.5 s: 0.05 m steps are 0.1 m/s; accel 0.2, 0, -0.4 m/s^2
     # (peak 0.4); jerk 0.4, -0.4, -0.8 m/s^3: rms sqrt((0.16 + 0.16 + 0.64) / 3)
     pos = np.array([[0, 0, 0], [0.05, 0, 0], [0.1, 0, 0], [0.05, 0, 0]], np.float32)
-    out = trajectory.analyse(pos, 0.5, max_accel=0.45, max_jerk_rms=0.6)
-    np.testing.assert_allclose(out["peak_accel"], 0.4, rtol=1e-5)
-    np.testing.assert_allclose(out["rms_jerk"], np.sqrt(0.96 / 3), rtol=1e-5)
-    np.testing.assert_allclose(out["path_length"], 0.15, rtol=1e-5)
-    assert bool(out["feasible"])
-    assert not bool(trajectory.analyse(pos, 0.5, max_accel=0.35, max_jerk_rms=0.6)["feasible"])
-    assert not bool(trajectory.analyse(pos, 0.5, max_accel=0.45, max_jerk_rms=0.5)["feasible"])
+    analyse = lambda a, j: trajectory.analyse(pos, 0.5, max_accel=a, max_jerk_rms=j)  # noqa: E731
+    out = analyse(0.45, 0.6)
+    np.testing.assert_allclose([out["peak_accel"], out["rms_jerk"], out["path_length"]],
+                               [0.4, np.sqrt(0.96 / 3), 0.15], rtol=1e-5)
+    assert bool(out["feasible"]) and not bool(analyse(0.35, 0.6)["feasible"])
+    assert not bool(analyse(0.45, 0.5)["feasible"])

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Mutation run (issue 19): mutmut over geometry.py, imm.py and the reward /
+# termination / observation functions of env.py, against the tests of those
+# modules (tests/test_geometry.py, test_imm.py, test_env.py: pyproject's
+# [tool.mutmut]). Writes benchmarks/results/mutation.json: every mutant's
+# status, the score killed / (total - equivalent), the run time, and each
+# surviving mutant with its diff and why it is equivalent (or that it is not).
+#
+#   bash benchmarks/mutation.sh              # the whole run (hours on 2 busy cores)
+#   bash benchmarks/mutation.sh geometry     # one target: geometry, imm or env
+#   MUTATION_CHILDREN=4 bash benchmarks/mutation.sh   # parallel workers (default: the cores)
+#
+# Resumable: a mutant with a result in mutants/ is not run again; delete
+# mutants/ (or set MUTATION_FRESH=1) to start over. mutmut is installed into
+# the active environment when it is not there at the pinned version (a
+# test-only tool: CI does not need it).
+#
+# How mutmut 3 runs here: it copies dronegates_jax/ into mutants/ with every
+# function behind a trampoline that calls the mutant named by
+# MUTANT_UNDER_TEST; a first pass records which tests reach which function
+# (tests/conftest.py clears JAX's caches before each test in that pass, or a
+# function jitted by an earlier test would be served compiled and never
+# reached); then each mutant runs, in a process forked from a server that has
+# collected the tests but started no JAX backend (forking a started XLA
+# client is unsafe), only the tests that reach its function, stopping at the
+# first failure. All of them share one persistent compilation cache
+# (DRONEGATES_TESTS_CACHE), so a program a mutant does not change is compiled once.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+MUTMUT_VERSION=3.8.1
+PY=${PYTHON:-python}
+if ! "$PY" -m pip show mutmut 2>/dev/null | grep -qx "Version: $MUTMUT_VERSION"; then
+    "$PY" -m pip install --quiet "mutmut==$MUTMUT_VERSION"
+fi
+if [ "${MUTATION_FRESH:-0}" = 1 ]; then rm -rf mutants; fi
+export DRONEGATES_TESTS_CACHE=${DRONEGATES_TESTS_CACHE:-$PWD/mutants/.jax-cache}
+export TF_CPP_MIN_LOG_LEVEL=3
+mkdir -p mutants benchmarks/results
+start=$(date +%s)
+# the mutants to run: those of the targets (benchmarks/mutation_report.py
+# --names) that have no result yet
+"$PY" -m mutmut run --max-children "${MUTATION_CHILDREN:-$(nproc)}" \
+    $("$PY" benchmarks/mutation_report.py --names "${1:-all}") || true
+end=$(date +%s)
+"$PY" benchmarks/mutation_report.py --seconds $((end - start)) --out benchmarks/results/mutation.json
