@@ -9,6 +9,12 @@
 #   bash benchmarks/mutation.sh              # the whole run (hours on 2 busy cores)
 #   bash benchmarks/mutation.sh geometry     # one target: geometry, imm or env
 #   MUTATION_CHILDREN=4 bash benchmarks/mutation.sh   # parallel workers (default: the cores)
+#   MUTATION_SAMPLE=150 bash benchmarks/mutation.sh    # a random 150 mutants a module (seed 0)
+#
+# The whole run is ~1,900 mutants (geometry 58, imm ~940, env's targets ~880)
+# at 0.2-0.35 a second on 2 cores: 1.5-2.5 hours. A sample estimates the score
+# (mutation.json gives its 95 % interval); the not-killed mutants it lists are
+# those of the sample.
 #
 # Resumable: a mutant with a result in mutants/ is not run again; delete
 # mutants/ (or set MUTATION_FRESH=1) to start over. mutmut is installed into
@@ -40,6 +46,6 @@ start=$(date +%s)
 # the mutants to run: those of the targets (benchmarks/mutation_report.py
 # --names) that have no result yet
 "$PY" -m mutmut run --max-children "${MUTATION_CHILDREN:-$(nproc)}" \
-    $("$PY" benchmarks/mutation_report.py --names "${1:-all}") || true
+    $("$PY" benchmarks/mutation_report.py --names "${1:-all}" --sample "${MUTATION_SAMPLE:-0}") || true
 end=$(date +%s)
 "$PY" benchmarks/mutation_report.py --seconds $((end - start)) --out benchmarks/results/mutation.json

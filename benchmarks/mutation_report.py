@@ -40,6 +40,32 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
      "where (any non-zero value)"),
     ("geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0), 0.0)", "jnp.where(crossed, dx, 1.0), 1.0)",
      "the crossing fraction where the segment does not cross; passed is crossed & ..., so it never counts"),
+    ("env", "_target", "params.num_gates - 1)", "params.num_gates + 1)",
+     "gates_passed <= num_gates, so the index is at most num_gates, which JAX's gather clamps to num_gates - 1: "
+     "the same gate, and after the last gate the end point is used instead"),
+    ("env", "step", "jnp.asarray(action, jnp.float32)", "jnp.asarray(action, None)",
+     "with float64 disabled (the env's float32 setting, JAX's default) a float action is float32 either way, "
+     "and an integer one clipped to [-1, 1] moves the drone by the same float32 amounts"),
+    ("env", "step", ".astype(jnp.float32)", ".astype(None)",
+     "astype(None) is the default float dtype, float32 with float64 disabled (the env's setting)"),
+    ("imm", "_condition_on", "axis=-1)", "axis=+1)",
+     "K * resid is (6, 2) (one model, unbatched: step loops over the models, vmap adds no axis inside): "
+     "axis 1 is axis -1"),
+    ("imm", "_f3", "jnp.where(tiny, 1.0, x)", "jnp.where(tiny, 2.0, x)",
+     "the stand-in for x where |x| < 0.01, used only by the branch jnp.where(tiny, series, ...) discards there "
+     "(any value that is not 0 keeps that branch finite, its gradient too)"),
+    ("imm", "predict", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, )",
+     "k * dt is cast to dtype afterwards: a product of two float32 numbers is exact in float64, so rounding it "
+     "once to float32 gives the correctly rounded float32 product, the same number"),
+    ("imm", "_transition_matrix", "dt.dtype), jnp.eye", "None), jnp.eye",
+     "F's entries are computed from dt (and the rate) and already have dt's dtype when the settings share one "
+     "dtype (the float32 defaults, or float64 throughout); only mixed-dtype settings could tell"),
+    ("imm", "model_matrices", "jnp.asarray(cfg.meas_std, F.dtype)", "jnp.asarray(cfg.meas_std, None)",
+     "multiplied by an eye of F's dtype, and step casts R to the filter's dtype: the same R whenever the "
+     "settings share one dtype"),
+    ("imm", "prediction_table", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, None)",
+     "ts is arange(dtype) * dt, then every entry is cast to dtype (jnp.asarray(v, dtype)): the same table "
+     "when dt has dtype's precision (the float32 defaults)"),
 ]
 
 
@@ -69,6 +95,27 @@ def targets(which: str = "all") -> dict[str, tuple[str, str]]:
             if functions is None or function in functions:
                 out[name] = (module, function)
     return out
+
+
+def sample(chosen: dict[str, tuple[str, str]], n: int) -> list[str]:
+    """Up to ``n`` mutants of each module of ``chosen``, drawn at random (seed 0,
+    so a later call draws the same ones); every mutant when ``n`` is 0."""
+    import random
+
+    out = []
+    for module in TARGETS:
+        names = sorted(k for k, (m, _) in chosen.items() if m == module)
+        out += names if n <= 0 or n >= len(names) else sorted(random.Random(0).sample(names, n))
+    return out
+
+
+def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
+    """The 95 % Wilson interval of a proportion k / n (a sampled score's spread)."""
+    if n == 0:
+        return [0.0, 1.0]
+    p, d = k / n, 1 + z * z / n
+    c, h = (p + z * z / (2 * n)) / d, z * ((p * (1 - p) + z * z / (4 * n)) / n) ** 0.5 / d
+    return [round(c - h, 4), round(c + h, 4)]
 
 
 def generate() -> None:
@@ -120,7 +167,7 @@ def report(seconds: int | None) -> dict:
     for name, (module, function) in sorted(chosen.items()):
         status = STATUS.get(codes.get(name), "suspicious")
         counts[status] = counts.get(status, 0) + 1
-        if status in KILLED:
+        if status in KILLED or status == "not checked":  # (not checked: outside a sample)
             continue
         before, after = diff(name, module)
         why = explain(module, function, before, after)
@@ -139,7 +186,9 @@ def report(seconds: int | None) -> dict:
     for r in rows:
         per_module[r["function"].split(".")[0]]["equivalent"] += r["equivalent"]
     for m in per_module.values():
-        m["score"] = round(m["killed"] / max(m["total"] - m["not_checked"] - m["equivalent"], 1), 4)
+        scored = m["total"] - m["not_checked"] - m["equivalent"]
+        m["score"] = round(m["killed"] / max(scored, 1), 4)
+        m["score_95"] = wilson(m["killed"], scored)  # a sample's spread (exact when every mutant ran)
     from importlib import metadata
 
     return {
@@ -150,6 +199,8 @@ def report(seconds: int | None) -> dict:
         "run_seconds": seconds, "total": len(chosen), "checked": checked, "by_status": counts,
         "killed": killed, "equivalent": equivalent,
         "score": round(killed / max(checked - equivalent, 1), 4),
+        "score_95": wilson(killed, checked - equivalent),
+        "sampled": {m: f"{v['total'] - v['not_checked']} of {v['total']}" for m, v in per_module.items()},
         "score_definition": "killed / (checked - equivalent); killed counts timeouts and crashes",
         "per_module": per_module,
         "not_killed": rows,
@@ -159,6 +210,8 @@ def report(seconds: int | None) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--names", default=None, help="print the unrun mutants of geometry, imm, env or all")
+    ap.add_argument("--sample", type=int, default=0,
+                    help="with --names: a random sample of this many mutants of each module (seed 0; 0: all)")
     ap.add_argument("--seconds", type=int, default=None)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -168,7 +221,7 @@ def main(argv=None) -> int:
         codes = {}
         for module in TARGETS:
             codes.update(results(module))
-        names = [n for n in targets(args.names) if codes.get(n) is None]
+        names = [n for n in sample(targets(args.names), args.sample) if codes.get(n) is None]
         print(" ".join(sorted(names)) if names else "--help")  # --help: nothing left to run
         return 0
     out = report(args.seconds)

@@ -624,3 +624,67 @@ def test_prediction_error_of_a_stale_measurement_by_hand():
     assert float(info["pred_error"]) == pytest.approx(0.03 * 5, abs=1e-5)
     truth = np.array([2.53 + 0.15, 1.5])
     assert float(info["pred_error_rel"]) == pytest.approx(0.15 / np.linalg.norm(truth), abs=1e-5)
+
+
+# --- cases the mutation run found unchecked (benchmarks/mutation.sh) ------------------------
+
+
+def test_paper_horizon_predictions_come_from_the_filter_of_the_mode():
+    # horizon_mode "paper": imm and cv predict with their own filter at
+    # Algorithm 2's horizon (folded into the gate bounds), none holds the measurement
+    preds = {}
+    for mode in ("imm", "cv", "none"):
+        p = dg.EnvParams(obs_mode=mode, horizon_mode="paper", gate_speed_mult=3.0)
+        _, s = jit_reset(jax.random.PRNGKey(3), p)
+        for t in range(6):
+            _, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.2, -0.1]), p)
+        jp = env_lib._as_jax(p)
+        pred, _, k = env_lib._crossing_prediction(s, jp)
+        assert float(k) == float(env_lib.paper_horizon(s, jp)) > 0
+        lo, hi = gates_lib.bounds(jp)
+        expect = (gates_lib.fold(imm.predict(s.filt, k, env_lib.filter_config(jp)), lo, hi) if mode != "none"
+                  else s.meas)
+        np.testing.assert_allclose(np.asarray(pred), np.asarray(expect), atol=1e-6)
+        preds[mode] = np.asarray(pred)
+    assert not np.allclose(preds["cv"], preds["none"], atol=1e-4)
+
+
+def test_intercept_of_an_approaching_path_by_hand():
+    # The predicted centre comes 0.05 m a step closer in y from 1 m to the side:
+    # lateral need 10 - 0.5 k steps, x needs 0.5 / 0.15 = 3.3: the earliest k
+    # with 10 - 0.5 k <= k is 6.67 -> 7 (each k judged on its own row of the path).
+    p = static_params()
+    s = hand_state(p, (3.0, 1.5, 1.5))
+    ks = np.arange(env_lib.HORIZON_GRID, dtype=np.float32)
+    path = np.stack([2.5 - 0.05 * ks, np.full_like(ks, 1.5)], axis=-1)
+    assert float(env_lib.intercept(jnp.asarray(path), s, env_lib._as_jax(p))) == 7.0
+
+
+def test_the_forward_term_is_judged_against_the_true_gate_not_the_measurement():
+    # every measurement lost: the held one says the gate is far to the side;
+    # flying straight at the true centre earns the forward term all the same
+    p = static_params(meas_dropout=0.99999)
+    s = hand_state(p, (3.0, 2.5, 1.5)).replace(meas=jnp.asarray([0.6, 0.4]))
+    _, _, _, _, info = step_once(s, FWD, p)
+    assert float(info["r_forward"]) == 0.5
+    # and a sideways move at the held measurement (cos 0.94 with the way to it,
+    # 0 with the way to the true gate, and no closer to it) earns nothing
+    _, _, _, _, info = step_once(s, [0.0, -1.0, -1.0], p)
+    assert float(info["r_forward"]) == 0.0
+
+
+def test_the_plane_clause_of_the_forward_term_by_hand():
+    # The drone 1 ms short of the plane, the gate centre 0.04 m to its side: a move
+    # of 0.1 m sideways points at the centre (aligned) but ends 0.06 m past it,
+    # farther than it started; it counts only if it reaches the gate's plane.
+    p = static_params()
+    x0 = 3.5 - 2.0 ** -10
+    s = hand_state(p, (x0, 2.46, 1.5))
+    a_x = 2.0 ** -10 / 0.15
+    _, s1, _, _, info = step_once(s, [a_x, 1.0, 0.0], p)
+    assert float(s1.pos[0]) == 3.5  # exactly on the plane (in float32 too): counts
+    assert float(info["r_forward"]) == 0.5
+    _, s1, _, _, info = step_once(s, [a_x * 1.5, 1.0, 0.0], p)  # beyond it: counts
+    assert float(s1.pos[0]) > 3.5 and float(info["r_forward"]) == 0.5
+    _, s1, _, _, info = step_once(s, [a_x / 2, 1.0, 0.0], p)  # short of it: no progress
+    assert float(s1.pos[0]) < 3.5 and float(info["r_forward"]) == 0.0

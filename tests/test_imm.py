@@ -180,12 +180,15 @@ def test_frozen_prediction_is_each_model_extrapolated_alone():
     F = np.asarray(imm.model_matrices(cfg)[0])
     predict = jax.jit(imm.predict)  # k is traced: one compile for every k
     path = np.asarray(imm.predict_path(state, 31, cfg))
+    predict(state, 0, cfg)
+    # jax.jit of one function shares its cache across wrappers: count what this test adds
+    compiled = predict._cache_size()
     for k in [0, 1, 7, 30]:
         expect = sum(float(state.mode_probs[i]) * (np.linalg.matrix_power(F[i], k) @ np.asarray(state.means[i]))[:2]
                      for i in range(2))
         np.testing.assert_allclose(np.asarray(predict(state, k, cfg)), expect, atol=1e-9)
         np.testing.assert_allclose(path[k], expect, atol=1e-9)
-    assert predict._cache_size() == 1
+    assert predict._cache_size() == compiled
 
 
 @pytest.mark.parametrize("models, rates", [(("cv", "ca"), None), (("cv", "ca", "harmonic"), [0.0, 0.4, 0.3])])
@@ -315,3 +318,38 @@ def test_a_bounded_filter_predicts_the_bounce():
     np.testing.assert_allclose(np.asarray(after.means[0]), [3.4, 1.0, -0.2, 0.0, 0.0, 0.0], atol=1e-12)
     unbounded = imm.step(state, jnp.asarray([0.0, 0.0]), cfg.replace(bounds=None), False)
     np.testing.assert_allclose(np.asarray(unbounded.means[0]), [3.6, 1.0, 0.2, 0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_log_likelihood_is_the_gaussian_log_density():
+    S = np.array([[0.05, 0.01], [0.01, 0.03]])
+    r = np.array([0.1, -0.2])
+    expect = -0.5 * (r @ np.linalg.solve(S, r) + np.log(np.linalg.det(S)) + 2 * np.log(2 * np.pi))
+    got = imm._log_likelihood(jnp.asarray(r), imm._cholesky2(jnp.asarray(S)))
+    assert float(got) == pytest.approx(expect, abs=1e-12)
+
+
+@pytest.mark.parametrize("prediction", ["switching", "frozen"])
+def test_a_float32_filter_stays_float32_with_float64_enabled(prediction):
+    # (this module runs with jax_enable_x64) a filter built from float32 numbers
+    # keeps float32 everywhere: nothing silently promotes it to float64
+    cfg = imm.IMMConfig(prediction=prediction, rates=np.zeros(2, np.float32))
+    z = np.asarray([2.5, 1.5], np.float32)
+    state = imm.init(z, cfg)
+    state = imm.step(imm.step(state, z + 0.01, cfg), z, cfg, False)
+    assert {a.dtype for a in jax.tree.leaves(state)} == {np.dtype(np.float32)}
+    assert {a.dtype for a in imm.model_matrices(cfg)} == {np.dtype(np.float32)}
+    assert imm.predict(state, 5, cfg).dtype == jnp.float32
+    assert imm.prediction_table(cfg, 8).dtype == jnp.float32
+    assert imm.init(np.asarray([2, 1], np.int32), cfg).means.dtype == jnp.float32  # an integer measurement
+
+
+def test_the_filter_keeps_its_measurements_dtype_whatever_the_config_holds():
+    # float64 settings (config64) and float32 measurements: a float32 filter
+    cfg = config64()
+    z = np.asarray([2.5, 1.5], np.float32)
+    state = imm.init(z, cfg)
+    state = imm.step(state, np.asarray(z, np.float64) + 0.01, cfg)  # a float64 measurement is cast to it
+    assert {a.dtype for a in jax.tree.leaves(state)} == {np.dtype(np.float32)}
+    assert imm.predict(state, 3, cfg).dtype == jnp.float32
+    assert imm.prediction_table(cfg, 8, jnp.float32).dtype == jnp.float32
+    assert imm.prediction_table(cfg.replace(prediction="frozen"), 8, jnp.float32).dtype == jnp.float32
