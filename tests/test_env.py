@@ -135,7 +135,7 @@ def test_truncation_and_terminal_state_is_frozen():
         obs, s, r, done, info = step_once(s, HOVER, p, seed=t)
     assert bool(done) and bool(info["truncated"]) and not bool(info["terminated"])
     assert int(info["outcome"]) == env_lib.TIMEOUT
-    assert float(r) == pytest.approx(-0.65 - 7.0)
+    assert float(r) == pytest.approx(-0.65 - 7.0) and float(info["r_timeout"]) == -7.0
     # No auto-reset: stepping a done state returns it unchanged, with zero reward.
     obs2, s2, r2, done2, info2 = step_once(s, FWD, p, seed=9)
     tree_allclose(s2, s)
@@ -688,3 +688,23 @@ def test_the_plane_clause_of_the_forward_term_by_hand():
     assert float(s1.pos[0]) > 3.5 and float(info["r_forward"]) == 0.5
     _, s1, _, _, info = step_once(s, [a_x / 2, 1.0, 0.0], p)  # short of it: no progress
     assert float(s1.pos[0]) < 3.5 and float(info["r_forward"]) == 0.0
+
+
+def test_on_the_last_gate_the_prediction_is_of_the_last_gate():
+    # each gate at its own (y, z); on the last one (2 passed) the oracle's
+    # crossing point is that gate's, not the one before
+    p = static_params(obs_mode="oracle")
+    s = hand_state(p, (6.0, 2.5, 1.5), gate_yz=((1.0, 1.0), (2.0, 2.0), (3.0, 1.2)), gates_passed=2)
+    pred, truth, _ = crossing(s, p)
+    np.testing.assert_allclose(truth, [3.0, 1.2], atol=1e-6)
+    np.testing.assert_allclose(pred, [3.0, 1.2], atol=1e-6)
+
+
+def test_step_keeps_the_state_dtypes():
+    # a leaf whose dtype changed would break every lax.scan carrying the state
+    for mode in ("imm", "oracle"):
+        p = dg.EnvParams(obs_mode=mode)
+        obs, s = jit_reset(jax.random.PRNGKey(1), p)
+        obs2, s2, r, done, _ = step_once(s, FWD, p)
+        assert jax.tree.map(lambda a: a.dtype, s2) == jax.tree.map(lambda a: a.dtype, s)
+        assert obs2.dtype == obs.dtype == jnp.float32 and r.dtype == jnp.float32 and done.dtype == jnp.bool_

@@ -165,6 +165,17 @@ def test_model_transitions_are_the_exponential_of_their_generator(kind, rate, A,
     np.testing.assert_allclose(np.asarray(imm.model_matrices(cfg)[0][0]), np.kron(expect, np.eye(2)), atol=1e-12)
 
 
+def test_fading_acceleration_series_just_below_its_switch():
+    # rate x t = 0.009 < 0.01: _f3 uses its series there (to x^2: error ~ x^3,
+    # 5e-8 relative here); against the exponential
+    from jax.scipy.linalg import expm
+
+    t, rate = 0.009, 1.0
+    F3 = np.array([[float(v) for v in row] for row in imm._f3("ca", np.float64(rate), np.float64(t))])
+    A = jnp.asarray([[0, 1, 0], [0, -rate, 1], [0, 0, -rate]], jnp.float64)
+    np.testing.assert_allclose(F3, np.asarray(expm(A * t)), rtol=5e-7, atol=1e-15)
+
+
 def filtered_state(cfg, seed=5, steps=40):
     _, zs = manoeuvring_track(seed, steps, 0.05)
     state = imm.init(jnp.asarray(zs[0]), cfg)
