@@ -33,6 +33,10 @@ STATUS = {1: "killed", 3: "killed", 0: "survived", 5: "no tests", 33: "no tests"
           -11: "segfault", -9: "segfault", None: "not checked"}
 KILLED = {"killed", "timeout", "segfault"}  # a test failed, hung or crashed: the mutant was detected
 
+# Reasons that several mutants share.
+_FLOAT32_DEFAULT = "zeros of the default float dtype, float32 with float64 disabled (the env's setting)"
+_NONE_IS_FALSE = "None is falsy like False: _target takes the same branch (the measured centre)"
+
 # (module, function, the original line's text, the mutated line's text) -> why no test can tell.
 EQUIVALENT: list[tuple[str, str, str, str, str]] = [
     ("geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0)", "jnp.where(crossed, dx, 2.0)",
@@ -49,20 +53,20 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
     ("env", "step", ".astype(jnp.float32)", ".astype(None)",
      "astype(None) is the default float dtype, float32 with float64 disabled (the env's setting)"),
     ("env", "observation", "true=False)", "true=None)",
-     "None is falsy like False: _target takes the same branch (the measured centre)"),
+     _NONE_IS_FALSE),
     ("env", "reach_excess", "true=False)", "true=None)",
-     "None is falsy like False: _target takes the same branch (the measured centre)"),
+     _NONE_IS_FALSE),
     ("env", "step", "jnp.minimum(gates_passed, G - 1)", "jnp.minimum(gates_passed, G + 1)",
      "gates_passed <= G, and JAX's gather clamps an index past the end to G - 1: the same gate"),
     ("env", "observation", "jnp.asarray(p, jnp.float32)", "jnp.asarray(p, None)",
      "the parts are float32 or small integers (gates passed) with float64 disabled; concatenate promotes them "
      "to float32, the same numbers"),
     ("env", "_oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), None)",
-     "zeros of the default float dtype, float32 with float64 disabled (the env's setting)"),
+     _FLOAT32_DEFAULT),
     ("env", "_oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
-     "zeros of the default float dtype, float32 with float64 disabled (the env's setting)"),
+     _FLOAT32_DEFAULT),
     ("env", "_oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),",
-     "zeros of the default float dtype, float32 with float64 disabled (the env's setting)"),
+     _FLOAT32_DEFAULT),
     ("imm", "_cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
      "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
     ("imm", "_apply_F", "isinstance(f, float) and f == 1.0", "and False",
@@ -186,27 +190,24 @@ def report(seconds: int | None) -> dict:
     for module in TARGETS:
         codes.update(results(module))
     rows, counts = [], {}
+    per_module = {module: {"total": 0, "killed": 0, "equivalent": 0, "not_checked": 0} for module in TARGETS}
     for name, (module, function) in sorted(chosen.items()):
         status = STATUS.get(codes.get(name), "suspicious")
         counts[status] = counts.get(status, 0) + 1
+        m = per_module[module]
+        m["total"] += 1
+        m["killed"] += status in KILLED
+        m["not_checked"] += status == "not checked"
         if status in KILLED or status == "not checked":  # (not checked: outside a sample)
             continue
         before, after = diff(name, module)
         why = explain(module, function, before, after)
+        m["equivalent"] += why is not None
         rows.append({"mutant": name, "function": f"{module}.{function}", "status": status, "original": before,
                      "mutated": after, "equivalent": why is not None, "why": why})
     killed = sum(counts.get(s, 0) for s in KILLED)
     equivalent = sum(r["equivalent"] for r in rows)
     checked = sum(n for s, n in counts.items() if s != "not checked")
-    per_module = {}
-    for name, (module, _) in chosen.items():
-        st = STATUS.get(codes.get(name), "suspicious")
-        m = per_module.setdefault(module, {"total": 0, "killed": 0, "equivalent": 0, "not_checked": 0})
-        m["total"] += 1
-        m["killed"] += st in KILLED
-        m["not_checked"] += st == "not checked"
-    for r in rows:
-        per_module[r["function"].split(".")[0]]["equivalent"] += r["equivalent"]
     for m in per_module.values():
         scored = m["total"] - m["not_checked"] - m["equivalent"]
         m["score"] = round(m["killed"] / max(scored, 1), 4)
