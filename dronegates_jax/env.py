@@ -27,6 +27,10 @@ HORIZON, GATES_PASSED, PACE = 15, 16, 19
 """Observation slots of the crossing time (steps / max_horizon), of the gates
 passed (/ number of gates) and of the pace: the fraction of full x speed that
 reaches the active gate's plane at the crossing time."""
+PACE_EARLY = 1.02
+"""What flying at the pace multiplies it by (the scripted flyer, the aim prior):
+2 % early, so that float round-off does not leave the drone a hair short of
+the plane at the crossing time."""
 
 OUTCOMES = ("running", "success", "boundary", "missed_gate", "timeout", "infeasible")
 """Values of ``info["outcome"]`` / ``state.outcome``, by index."""

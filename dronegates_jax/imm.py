@@ -310,11 +310,12 @@ def step(state: IMMState, z: jax.Array, cfg: IMMConfig, has_measurement: jax.Arr
     means0, covs0, log_cbar = _mix(state, log_T)
     z = jnp.asarray(z, dtype)
     has = jnp.asarray(has_measurement)
+    bounds = None if cfg.bounds is None else tuple(jnp.asarray(b, dtype) for b in cfg.bounds)
     means, covs, ll = [], [], []
     for i, kind in enumerate(cfg.models):
         m_pred, P_pred = _predict(means0[i], covs0[i], _f3(kind, cfg.rate(i), dt), Q[i])
-        if cfg.bounds is not None:
-            m_pred, P_pred = _reflect(m_pred, P_pred, *(jnp.asarray(b, dtype) for b in cfg.bounds))
+        if bounds is not None:
+            m_pred, P_pred = _reflect(m_pred, P_pred, *bounds)
         m_post, P_post, lik = _condition_on(m_pred, P_pred, R, z)
         means.append(jnp.where(has, m_post, m_pred))
         covs.append(jnp.where(has, P_post, P_pred))

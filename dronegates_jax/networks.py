@@ -71,10 +71,10 @@ def network_factory(spec: dict[str, Any]) -> Callable:
                 # learning which way to steer (README, "Making the course learnable").
                 # And in time: the x mean starts at the observation's pace,
                 # which reaches the gate's plane when the prediction says the
-                # gate will be at that point (2 % early against round-off).
+                # gate will be at that point (core.PACE_EARLY: a little early).
                 out = policy.apply(processor_params, policy_params, obs)
                 lateral = aim * obs[..., core.CROSSING_OFFSET][..., 1:]
-                pace = jnp.clip(1.02 * obs[..., core.PACE], 0.0, PACE_CAP)
+                pace = jnp.clip(core.PACE_EARLY * obs[..., core.PACE], 0.0, PACE_CAP)
                 if isinstance(out, tuple):  # "normal": (mean, std), the mean is the action
                     prior = jnp.concatenate([pace[..., None], lateral], axis=-1)
                     return out[0] + prior, out[1]

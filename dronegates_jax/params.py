@@ -20,16 +20,16 @@ import numpy as np
 from flax import struct
 
 OBS_MODES = ("imm", "cv", "none", "oracle")
-HORIZON_MODES = ("intercept", "paper")
-PREDICTIONS = ("switching", "frozen")
-"""Filter look-ahead rules (``EnvParams.imm_prediction``, imm.predict)."""
-"""Crossing-time rules (``EnvParams.horizon_mode``): the intercept (default) or Algorithm 2."""
-HORIZON_GRID = 128
-"""The intercept rule searches crossing times 0..HORIZON_GRID-1 steps (a static
-size); ``max_horizon`` must stay below it."""
 """Observation modes: the IMM prediction (the paper), one constant-velocity
 Kalman filter, no prediction (the current measured gate position stands in for
 it), and an oracle (the true gate position at the predicted crossing time)."""
+HORIZON_MODES = ("intercept", "paper")
+"""Crossing-time rules (``EnvParams.horizon_mode``): the intercept (default) or Algorithm 2."""
+PREDICTIONS = ("switching", "frozen")
+"""Filter look-ahead rules (``EnvParams.imm_prediction``, imm.predict)."""
+HORIZON_GRID = 128
+"""The intercept rule searches crossing times 0..HORIZON_GRID-1 steps (a static
+size); ``max_horizon`` must stay below it."""
 
 FILTER_MODELS = ("cv", "ca", "harmonic")
 """Motion models the IMM can hold (imm.py explains each)."""

@@ -98,7 +98,7 @@ def env_params_to_json(params: EnvParams) -> dict[str, Any]:
     out = {}
     for f in dataclasses.fields(params):
         v = getattr(params, f.name)
-        out[f.name] = v if isinstance(v, str) else list(v) if isinstance(v, tuple) else np.asarray(v).tolist()
+        out[f.name] = v if isinstance(v, str) else np.asarray(v).tolist()  # a tuple of str: a list of str
     return out
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, PACE
+from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, PACE, PACE_EARLY
 from dronegates_jax.params import EnvParams
 
 
@@ -32,8 +32,7 @@ def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.2
     else:
         # Reach the plane at the crossing time the observation gives (its
         # pace: the earliest step at which the predicted centre is within
-        # reach), 2 % early so that float round-off does not leave the drone
-        # a hair short of the plane; full speed once every gate is passed.
-        forward = jnp.clip(1.02 * obs[..., PACE], 0.0, 1.0)
+        # reach), a little early; full speed once every gate is passed.
+        forward = jnp.clip(PACE_EARLY * obs[..., PACE], 0.0, 1.0)
         forward = jnp.where(obs[..., GATES_PASSED] >= 1.0, 1.0, forward)
     return jnp.concatenate([forward[..., None], lateral], axis=-1)
