@@ -151,11 +151,11 @@ def main(argv=None) -> int:
     key = jax.random.PRNGKey(args.seed)
     t0 = time.perf_counter()
     if args.sweep == "speed":
-        bar = progress_printer("sweep" if not procs.several else f"sweep (process {procs.index})")
+        bar = progress_printer("sweep" if not procs.several else f"sweep (process {procs.index})", unit="cells")
         per_run = []
         for i, run in enumerate(runs):
-            def tick(done, total, i=i):
-                bar(_Tick(i * total + done, len(runs) * total, {}))
+            def tick(done, total, success, i=i):
+                bar(_Tick(i * total + done, len(runs) * total, {"success_rate": success}))
             per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
                                                   args.episodes, progress=tick, devices=devices,
                                                   across_processes=True))

@@ -103,10 +103,12 @@ def add_course_flags(ap: argparse.ArgumentParser, trains: bool, help_text: Calla
 
 class progress_printer:
     """A one-line progress bar with rate and ETA on stderr (a plain line per
-    update when stderr is not a terminal)."""
+    update when stderr is not a terminal). ``unit`` names what ``env_steps``
+    counts (env steps for training, cells for the sweep); success and reward
+    are shown when the update's metrics hold them."""
 
-    def __init__(self, label: str, width: int = 28):
-        self.label, self.width, self.t0 = label, width, time.perf_counter()
+    def __init__(self, label: str, width: int = 28, unit: str = "steps"):
+        self.label, self.width, self.unit, self.t0 = label, width, unit, time.perf_counter()
         self.tty = sys.stderr.isatty()
         self._open = False
 
@@ -117,9 +119,11 @@ class progress_printer:
         filled = int(round(self.width * frac))
         bar = "#" * filled + "-" * (self.width - filled)
         m = p.metrics
-        line = (f"{self.label} [{bar}] {100 * frac:5.1f}% {p.env_steps:>9,} steps | "
-                f"success {100 * m.get('success_rate', 0):5.1f}% reward {m.get('episode_reward', 0):7.1f} | "
-                f"{elapsed:5.1f}s elapsed, ETA {eta:5.1f}s")
+        fields = [f"{self.label} [{bar}] {100 * frac:5.1f}% {p.env_steps:>9,} {self.unit}"]
+        if "success_rate" in m:
+            fields.append(f"success {100 * m['success_rate']:5.1f}%"
+                          + (f" reward {m['episode_reward']:7.1f}" if "episode_reward" in m else ""))
+        line = " | ".join(fields + [f"{elapsed:5.1f}s elapsed, ETA {eta:5.1f}s"])
         if self.tty:
             print("\r" + line, end="", file=sys.stderr, flush=True)
             self._open = True

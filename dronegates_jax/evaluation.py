@@ -181,7 +181,7 @@ def _cell_sharding(devices):
 
 def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, gate_mults,
                 num_episodes: int = 1024, batches: int = 8, chunk: int | None = None,
-                progress: Callable[[int, int], None] | None = None, devices=None,
+                progress: Callable[[int, int, float], None] | None = None, devices=None,
                 across_processes: bool = False) -> list[dict[str, float]]:
     """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
 
@@ -194,7 +194,9 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     chunks are dealt out over the processes, chunk c to process c mod P, and
     their per-episode results gathered: every process returns every row, the
     same as one process gives (each cell has its own key, and its chunk the
-    same cells). Returns one row per cell with drone_speed_mult,
+    same cells). ``progress(done, total, success)`` is called after each
+    chunk: cells done of the grid's, and the mean success rate over the cells
+    this process has computed so far. Returns one row per cell with drone_speed_mult,
     gate_speed_mult and the metrics of ``summarize_batches``."""
     from dronegates_jax.distributed import gather_trees, processes
 
@@ -215,13 +217,15 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     count, index = (share.count, share.index) if share else (1, 0)
     # every process runs as many chunks (a collective gathers them), the last ones repeated
     mine = range(index, -(-len(starts) // count) * count, count)
-    results = []
+    results, successes = [], []
     for done, c in enumerate(mine, start=1):
         sel = idx[starts[min(c, len(starts) - 1)]:][:chunk]
         res = fn(place(jax.tree.map(lambda a: a[sel], grid)), place(keys[sel]))
         results.append({k: np.asarray(v) for k, v in res.items()})
         if progress is not None:
-            progress(min(done * chunk * count, cells), cells)
+            real = min(chunk, cells - starts[min(c, len(starts) - 1)]) if c < len(starts) else 0
+            successes.extend(np.mean(results[-1]["success"][:real], axis=-1).tolist())
+            progress(min(done * chunk * count, cells), cells, float(np.mean(successes)) if successes else 0.0)
     if count > 1:
         every = gather_trees(results)
         results = [every[c % count][c // count] for c in range(len(starts))]

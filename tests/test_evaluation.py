@@ -107,9 +107,15 @@ def test_sweep_compiles_once_for_the_whole_grid():
         traces.append(obs.shape)  # runs once per trace, not per call
         return steer_to_prediction(obs, params)
 
+    ticks = []
     rows = evaluation.sweep_speed(policy, params, jax.random.PRNGKey(2), [0.5, 1.0, 3.0], [1.0, 4.0],
-                                  num_episodes=64, chunk=4)  # 6 cells in 2 calls, the last one padded
+                                  num_episodes=64, chunk=4,  # 6 cells in 2 calls, the last one padded
+                                  progress=lambda *a: ticks.append(a))
     assert len(traces) == 1
+    # progress in cells, with the success of the cells done so far (the padding not counted)
+    rates = [r["success_rate"] for r in rows]
+    assert [t[:2] for t in ticks] == [(4, 6), (6, 6)]
+    np.testing.assert_allclose([t[2] for t in ticks], [np.mean(rates[:4]), np.mean(rates)], rtol=1e-6)
     assert [(r["drone_speed_mult"], r["gate_speed_mult"]) for r in rows] == [
         (0.5, 1.0), (1.0, 1.0), (3.0, 1.0), (0.5, 4.0), (1.0, 4.0), (3.0, 4.0)]
     by = {(r["drone_speed_mult"], r["gate_speed_mult"]): r for r in rows}
@@ -327,3 +333,20 @@ def test_eval_cli_errors_from_outside(tmp_path):
     assert_one_line_error(eval_cli("--run", str(run), "--out", str(blocker / "sub")), "is not writable")
     (run / "policy.msgpack").write_bytes(b"\x00" * 7)
     assert_one_line_error(eval_cli("--run", str(run)), "not a readable msgpack")
+
+
+def test_progress_line_names_its_unit_and_shows_only_the_metrics_it_has(capsys):
+    from dronegates_jax.cli import progress_printer
+
+    class Tick:
+        def __init__(self, done, total, metrics):
+            self.env_steps, self.total_steps, self.metrics = done, total, metrics
+
+    progress_printer("sweep", unit="cells")(Tick(6, 36, {"success_rate": 0.5}))
+    progress_printer("train")(Tick(1000, 4000, {"success_rate": 0.25, "episode_reward": 12.5}))
+    progress_printer("train")(Tick(0, 4000, {}))
+    sweep, train, empty = capsys.readouterr().err.strip().splitlines()
+    assert "  16.7%         6 cells | success  50.0% | " in sweep and "reward" not in sweep
+    assert "  25.0%     1,000 steps | success  25.0% reward    12.5 | " in train
+    assert "0 steps | " in empty and "success" not in empty
+
