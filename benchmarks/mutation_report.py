@@ -25,7 +25,7 @@ MUTANTS = ROOT / "mutants" / "dronegates_jax"
 # time the observation carries); reset, the sensor model and the filter's
 # configuration are not targets.
 ENV_FUNCTIONS = ("step", "observation", "_target", "_lateral_potential", "_active_target_x", "lateral_shortfall",
-                 "paper_horizon", "reach_excess", "intercept", "_oracle_intercept", "_crossing_prediction")
+                 "paper_horizon", "reach_excess", "intercept", "intercept_at_rest", "_oracle_intercept", "_crossing_prediction")
 TARGETS = {"geometry": None, "imm": None, "env": ENV_FUNCTIONS}  # None: every function of the module
 
 STATUS = {1: "killed", 3: "killed", 0: "survived", 5: "no tests", 33: "no tests", 34: "skipped",

@@ -150,6 +150,18 @@ def intercept(path: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
     return jnp.where(jnp.any(feasible), jnp.argmax(feasible), jnp.argmin(excess)).astype(jnp.float32)
 
 
+def intercept_at_rest(centre: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
+    """``intercept`` of a prediction that stays at ``centre`` (2,) m for every
+    k (the ``none`` mode), in closed form: its excess is need - k with need
+    independent of k, so the earliest reachable k is ceil(need), and where
+    that is past the search's end (max_horizon, or the grid's last row) the
+    least-missed k is that end. The same number as ``intercept`` on the
+    constant path, without its K rows."""
+    k_end = jnp.maximum(jnp.minimum(jnp.floor(params.max_horizon), HORIZON_GRID - 1), 0.0)
+    need = reach_excess(jnp.zeros((), jnp.float32), centre, state, params)
+    return jnp.minimum(jnp.ceil(need), k_end).astype(jnp.float32)
+
+
 def _oracle_intercept(gate: gates_lib.GateState, state: EnvState, params: EnvParams):
     """``intercept`` on the gate's true future centres, rolled forward one step
     at a time until the first reachable one (or max_horizon): (k, centre)."""
@@ -173,14 +185,12 @@ def _oracle_intercept(gate: gates_lib.GateState, state: EnvState, params: EnvPar
 
 
 def _predicted_path(state: EnvState, params: EnvParams) -> jax.Array:
-    """The mode's predicted centre (K, 2) k = 0..K-1 steps ahead (imm, cv, none)."""
-    if params.obs_mode in ("imm", "cv"):
-        cfg = filter_config(params)
-        lo, hi = gates_lib.bounds(params)
-        # Gates never leave [lo, hi] and bounce off its edges: a prediction is
-        # folded back inside, as the gate itself would be.
-        return gates_lib.fold(imm.predict_path(state.filt, HORIZON_GRID, cfg), lo, hi)
-    return jnp.broadcast_to(state.meas, (HORIZON_GRID, 2))
+    """The filter's predicted centre (K, 2) k = 0..K-1 steps ahead (imm, cv)."""
+    cfg = filter_config(params)
+    lo, hi = gates_lib.bounds(params)
+    # Gates never leave [lo, hi] and bounce off its edges: a prediction is
+    # folded back inside, as the gate itself would be.
+    return gates_lib.fold(imm.predict_path(state.filt, HORIZON_GRID, cfg), lo, hi)
 
 
 def _crossing_prediction(state: EnvState, params: EnvParams):
@@ -202,6 +212,10 @@ def _crossing_prediction(state: EnvState, params: EnvParams):
     elif params.obs_mode == "oracle":
         k, truth = _oracle_intercept(active, state, params)
         pred = truth
+    elif params.obs_mode == "none":  # the gate is assumed to stay where it was seen
+        pred = state.meas
+        k = intercept_at_rest(pred, state, params)
+        truth = gates_lib.rollout_position(active, k, params)
     else:
         path = _predicted_path(state, params)
         k = intercept(path, state, params)

@@ -649,6 +649,31 @@ def test_paper_horizon_predictions_come_from_the_filter_of_the_mode():
     assert not np.allclose(preds["cv"], preds["none"], atol=1e-4)
 
 
+def test_intercept_at_rest_is_the_search_over_a_constant_path():
+    # The none mode's closed form against intercept's row-by-row search on the
+    # same centre repeated K times: random drones, centres, speeds, gates
+    # passed (the end's x-only case) and horizon caps, fractional, past the
+    # grid and below the need included; ties at integer needs by construction.
+    rng = np.random.default_rng(3)
+    p0 = static_params()
+    search = jax.jit(lambda path, s, p: env_lib.intercept(path, s, p))
+    rest = jax.jit(lambda c, s, p: env_lib.intercept_at_rest(c, s, p))
+    ks, caps = [], []
+    for i in range(40):
+        cap = [100.0, 5.5, 0.0, 300.0, float(rng.uniform(1, 40))][i % 5]
+        p = env_lib._as_jax(p0.replace(max_horizon=cap, drone_speed_mult=float(rng.uniform(0.3, 3.0))))
+        pos = rng.uniform([0.0, 0.0, 0.0], [3.4, 5.0, 3.0])
+        if i % 7 == 0:  # an x distance of a whole number of steps: need is an integer
+            pos[0] = 3.5 - 0.15 * float(p.drone_speed_mult) * int(rng.integers(1, 20))
+        s = hand_state(p0, pos, gates_passed=int(rng.integers(0, 4)))
+        centre = jnp.asarray(rng.uniform([0.0, 0.0], [5.0, 3.0]), jnp.float32)
+        path = jnp.broadcast_to(centre, (env_lib.HORIZON_GRID, 2))
+        k = float(rest(centre, s, p))
+        assert k == float(search(path, s, p)), (i, cap, pos)
+        ks.append(k), caps.append(cap)
+    assert len(set(ks)) > 10 and any(k == 5.0 for k, c in zip(ks, caps) if c == 5.5)  # the cases vary
+
+
 def test_intercept_of_an_approaching_path_by_hand():
     # The predicted centre comes 0.05 m a step closer in y from 1 m to the side:
     # lateral need 10 - 0.5 k steps, x needs 0.5 / 0.15 = 3.3: the earliest k
