@@ -14,6 +14,14 @@ with the true centre at the window's end, folded into the gate bounds as the
 env folds it. The ``cv`` mode's single filter is fitted the same way, so
 the comparison is always against the best-tuned CV filter.
 
+Two further terms make a fit answer for the mode probabilities and a pattern's
+ratio: ``--target manoeuvre=0.85`` holds that pattern's imm / cv error ratio to
+0.85 instead of 1 (under the same hinge), ``--separation W`` adds W x the
+shortfall of the CA mode's mean probability on manoeuvre above bounce from
+``--sep-target`` at each gate speed. ``--patterns manoeuvre --models ca`` fits
+one model on one pattern alone: what the model can do when the pattern is
+known (a ceiling for the IMM on it). ``--out NAME`` names the results file.
+
 Prints the fitted values (as EnvParams fields) and the error per pattern before
 and after, beside no prediction; saves benchmarks/results/tune_imm_<scenario>.json.
 """
@@ -149,20 +157,34 @@ def evaluate(params: dg.EnvParams, mode: str, data) -> dict:
 
 
 def fit(params: dg.EnvParams, mode: str, data, baseline, steps: int, lr: float,
-        hinge: float = 0.0) -> tuple[dg.EnvParams, list]:
+        hinge: float = 0.0, targets: dict | None = None, separation: float = 0.0,
+        sep_target: float = 0.0) -> tuple[dg.EnvParams, list]:
     """Fits ``mode``'s filter: minimises the mean over cells (gate speed x
     pattern) of its error relative to ``baseline`` (that cell's error of
-    another predictor), plus ``hinge`` x the mean excess of that ratio over 1
-    (a cell where the fit would be worse than the baseline costs more)."""
+    another predictor), plus ``hinge`` x the mean excess of that ratio over its
+    target (``targets[pattern]``, else 1: a cell where the fit would miss it
+    costs more), plus ``separation`` x the shortfall of the CA mode's mean
+    probability on the manoeuvre pattern above the bounce pattern's from
+    ``sep_target``, at each gate speed (the IMM's modes must tell the two apart)."""
     theta = to_theta(params, mode)
+    targets = targets or {}
+    ca = params.imm_models.index("ca") if "ca" in params.imm_models else None
+    man, bounce = dg.PATTERNS.index("manoeuvre"), dg.PATTERNS.index("bounce")
 
     def loss(theta):
         p0 = from_theta(params, mode, theta).replace(obs_mode=mode)
-        total = 0.0
+        total, ca_prob = 0.0, {}
         for ((g, pat), d), b in zip(data, baseline):
             p = p0.replace(gate_speed_mult=g)
-            ratio = jnp.mean(window_errors(filter_config(p), p, *d)[0]) / b
-            total = total + (ratio + hinge * jax.nn.relu(ratio - 1.0)) / len(data)
+            err, probs = window_errors(filter_config(p), p, *d)
+            ratio = jnp.mean(err) / b
+            target = targets.get(dg.PATTERNS[pat], 1.0)
+            total = total + (ratio + hinge * jax.nn.relu(ratio - target)) / len(data)
+            if mode == "imm" and ca is not None:
+                ca_prob[(g, pat)] = jnp.mean(probs[:, ca])
+        for g in {g for (g, _), _ in data} if separation > 0 and ca_prob else ():
+            if (g, man) in ca_prob and (g, bounce) in ca_prob:
+                total = total + separation * jax.nn.relu(sep_target - ca_prob[(g, man)] + ca_prob[(g, bounce)])
         return total
 
     opt = optax.adam(optax.exponential_decay(lr, steps, 0.1))  # lr -> lr / 10 over the fit
@@ -215,7 +237,21 @@ def main(argv=None) -> None:
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--lr", type=float, default=0.1)
     ap.add_argument("--hinge", type=float, default=4.0, help="extra cost of a cell where imm is worse than cv")
+    ap.add_argument("--target", action="append", default=[], metavar="PATTERN=RATIO",
+                    help="the imm / cv error ratio the hinge holds a pattern to (default 1), e.g. manoeuvre=0.85")
+    ap.add_argument("--separation", type=float, default=0.0,
+                    help="weight of the CA mode's probability on manoeuvre above bounce falling short of --sep-target")
+    ap.add_argument("--sep-target", type=float, default=0.35)
+    ap.add_argument("--patterns", nargs="+", default=None, choices=[p for p in dg.PATTERNS if p != "static"],
+                    help="fit and test on these patterns only (default: the scenario's moving ones)")
+    ap.add_argument("--out", default=None, help="results file name (default tune_imm_<scenario>)")
     args = ap.parse_args(argv)
+    try:
+        targets = {k: float(v) for k, v in (t.split("=", 1) for t in args.target)}
+    except ValueError:
+        ap.error("--target takes PATTERN=RATIO, e.g. manoeuvre=0.85")
+    if unknown := set(targets) - set(dg.PATTERNS):
+        ap.error(f"--target: unknown pattern {sorted(unknown)[0]!r}; use one of {dg.PATTERNS}")
     t0 = time.perf_counter()
     params = dg.SCENARIOS[args.scenario]
     if args.models:
@@ -228,7 +264,8 @@ def main(argv=None) -> None:
                                 imm_rates=np.asarray([start[m][1] for m in args.models], np.float32))
     mults = args.gate_mults or ([1.0, 3.0] if args.scenario == "paper" else [1.0])
     mults = [m * float(params.gate_speed_mult) for m in mults]
-    patterns = [i for i, name in enumerate(dg.PATTERNS) if name != "static" and float(params.pattern_probs[i]) > 0]
+    patterns = [i for i, name in enumerate(dg.PATTERNS) if name != "static" and float(params.pattern_probs[i]) > 0
+                and (args.patterns is None or name in args.patterns)]
     data = dataset(params, jax.random.PRNGKey(0), args.tracks, mults, patterns)
     test = dataset(params, jax.random.PRNGKey(1), 2 * args.tracks, mults, patterns)
     before, _ = table(params, params, test)
@@ -237,14 +274,16 @@ def main(argv=None) -> None:
     none = evaluate(params, "none", data)
     params, cv_loss = fit(params, "cv", data, [none[k][0] for k, _ in data], args.steps, args.lr)
     cv = evaluate(params, "cv", data)
-    fitted, imm_loss = fit(params, "imm", data, [cv[k][0] for k, _ in data], args.steps, args.lr, args.hinge)
+    fitted, imm_loss = fit(params, "imm", data, [cv[k][0] for k, _ in data], args.steps, args.lr, args.hinge,
+                          targets, args.separation, args.sep_target)
     after, rows = table(params, fitted, test)
     print("after (held-out windows):\n" + after)
     print("fitted:", fields(fitted))
-    path = save_json(f"tune_imm_{args.scenario}", {
+    path = save_json(args.out or f"tune_imm_{args.scenario}", {
         "benchmark": "tune_imm", "command": "python benchmarks/tune_imm.py " + " ".join(argv or sys.argv[1:]),
         "machine": machine(), "scenario": args.scenario, "gate_speed_mults": mults, "steps": args.steps,
-        "hinge": args.hinge, "fitted": fields(fitted), "loss_cv": [cv_loss[0], cv_loss[-1]],
+        "hinge": args.hinge, "targets": targets, "separation": args.separation,
+        "sep_target": args.sep_target, "fitted": fields(fitted), "loss_cv": [cv_loss[0], cv_loss[-1]],
         "loss_imm": [imm_loss[0], imm_loss[-1]], "table_before": before, "table_after": after, "rows": rows,
         "seconds": round(time.perf_counter() - t0, 1)})
     print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
