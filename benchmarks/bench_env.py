@@ -7,8 +7,16 @@ vmapped steps under lax.scan with random actions (biased forward); the figure
 is the median over ``repeats`` calls after a warm-up (compile) call. There is no
 auto-reset: an episode that ends stays frozen but is still computed, as it is
 inside a training batch. Prints (and records under "machine") the backend and
-device first, so that a GPU figure is labelled as one. Saves
-benchmarks/results/bench_env.json.
+device first, so that a GPU figure is labelled as one.
+
+The reference, measured in the same process at every env count: a bare JAX
+point mass (3-D position, a velocity action clipped to the drone's speeds, the
+box check, the same vmap + lax.scan, random actions drawn the same way). Each
+row's ``ratio_to_point_mass`` is its steps/s over the point mass's at that
+batch: the figure that survives this machine's hour-to-hour drift. The
+breakdown at the largest batch splits an imm step into gate motion, the IMM
+filter and the rest (observation, prediction search, reward, termination).
+Saves benchmarks/results/bench_env.json.
 """
 
 from __future__ import annotations
@@ -45,17 +53,49 @@ def make_run(n: int, steps: int, params: dg.EnvParams):
     return jax.jit(run)
 
 
-def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
-    params = dg.EnvParams(obs_mode=mode)
-    run = make_run(n, steps, params)
+def make_point_mass_run(n: int, steps: int):
+    """The reference: n point masses stepped ``steps`` times, same scan shape."""
+    def run(key, params):
+        box, vmax = params.box_size, params.v_max * params.drone_speed_mult
+        pos = jax.random.uniform(key, (n, 3)) * box
+
+        def body(pos, k):
+            ka, _ = jax.random.split(k)
+            action = jax.random.uniform(ka, (n, 3), minval=-1.0, maxval=1.0) + jnp.array([0.5, 0.0, 0.0])
+            step = jax.vmap(lambda p, a: p + params.dt * vmax * jnp.clip(a, -1.0, 1.0))
+            new = step(pos, action)
+            inside = jnp.all((new >= 0.0) & (new <= box), axis=-1)
+            reward = jnp.where(inside, -jnp.linalg.norm(new - box, axis=-1), -10.0)
+            pos = jnp.where(inside[:, None], new, pos)  # an episode that ends stays frozen
+            return pos, reward.sum() + pos.sum()
+
+        pos, out = jax.lax.scan(body, pos, jax.random.split(key, steps))
+        return out.sum()
+
+    return jax.jit(run)
+
+
+def _time(run, params, repeats: int) -> tuple[float, list[float]]:
     t0 = time.perf_counter()
     run(jax.random.PRNGKey(0), params).block_until_ready()
-    compile_s = time.perf_counter() - t0
+    first = time.perf_counter() - t0
     times = []
     for i in range(repeats):
         t0 = time.perf_counter()
         run(jax.random.PRNGKey(i + 1), params).block_until_ready()
         times.append(time.perf_counter() - t0)
+    return first, times
+
+
+def point_mass(n: int, steps: int, repeats: int) -> dict:
+    _, times = _time(make_point_mass_run(n, steps), dg.EnvParams(), repeats)
+    return {"num_envs": n, "median_s": round(statistics.median(times), 5),
+            "steps_per_s": round(n * steps / statistics.median(times))}
+
+
+def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
+    params = dg.EnvParams(obs_mode=mode)
+    compile_s, times = _time(make_run(n, steps, params), params, repeats)
     med = statistics.median(times)
     return {"num_envs": n, "obs_mode": mode, "steps": steps, "repeats": repeats,
             "first_call_s": round(compile_s, 3), "median_s": round(med, 5),
@@ -95,8 +135,11 @@ def breakdown(n: int, steps: int, repeats: int) -> dict:
         return round(1e3 * statistics.median(times) / steps, 4)
 
     whole = measure(n, "imm", steps, repeats)
-    return {"num_envs": n, "env_step_ms": round(1e3 * whole["median_s"] / steps, 4),
-            "gate_motion_ms": ms_per_step(gate_run, g0, params), "imm_step_ms": ms_per_step(imm_run, f0, jax.random.PRNGKey(1))}
+    out = {"num_envs": n, "env_step_ms": round(1e3 * whole["median_s"] / steps, 4),
+           "gate_motion_ms": ms_per_step(gate_run, g0, params), "imm_step_ms": ms_per_step(imm_run, f0, jax.random.PRNGKey(1))}
+    out["rest_ms"] = round(out["env_step_ms"] - out["gate_motion_ms"] - out["imm_step_ms"], 4)
+    out["point_mass_step_ms"] = round(1e3 * point_mass(n, steps, repeats)["median_s"] / steps, 4)
+    return out
 
 
 def main(argv=None) -> None:
@@ -108,18 +151,26 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     facts = machine()
     print(describe(facts), flush=True)
-    rows = []
-    for mode in args.modes:
-        for n in args.envs:
+    rows, reference = [], {}
+    for n in args.envs:
+        reference[n] = point_mass(n, args.steps, args.repeats)
+        print(f"point mass {n:6d} envs: {reference[n]['steps_per_s'] / 1e6:8.3f} M steps/s (median, the reference)",
+              flush=True)
+        for mode in args.modes:
             row = measure(n, mode, args.steps, args.repeats)
+            row["point_mass_steps_per_s"] = reference[n]["steps_per_s"]
+            row["ratio_to_point_mass"] = round(row["steps_per_s"] / reference[n]["steps_per_s"], 5)
             rows.append(row)
             print(f"{mode:6s} {n:6d} envs: {row['steps_per_s'] / 1e6:8.3f} M steps/s (median), "
+                  f"{row['ratio_to_point_mass']:.4f} x the point mass, "
                   f"best {row['best_steps_per_s'] / 1e6:.3f} M, first call {row['first_call_s']:.1f} s", flush=True)
     parts = breakdown(max(args.envs), args.steps, args.repeats)
     print(f"breakdown at {parts['num_envs']} envs, ms per step: whole env step {parts['env_step_ms']}, "
-          f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}", flush=True)
+          f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}, rest {parts['rest_ms']}; "
+          f"point mass {parts['point_mass_step_ms']}", flush=True)
     path = save_json("bench_env", {"benchmark": "bench_env", "command": "python benchmarks/bench_env.py " + " ".join(argv or sys.argv[1:]),
-                                   "machine": facts, "results": rows, "breakdown": parts})
+                                   "machine": facts, "results": rows, "reference": list(reference.values()),
+                                   "breakdown": parts})
     print(f"saved {path}")
 
 

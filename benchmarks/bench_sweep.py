@@ -1,10 +1,14 @@
-"""The speed sweep's goals: the default grid (6 x 6 cells x 1,024 episodes)
-in <= 15 s wall including compile, cold and warm; evaluation throughput.
+"""The speed sweep's goals, as ratios to a reference run beside it: the
+default grid (6 x 6 cells x 1,024 episodes) as a whole eval.py process,
+cold <= 1.0 x and warm <= 0.5 x a Brax PPO point-mass run of 300k steps
+(1,024 envs, whole process, ``benchmarks/point_mass_ppo.py``); evaluation throughput.
 
     python benchmarks/bench_sweep.py [--run runs/NAME]
 
 Without --run it trains one (`train.py --num-envs 1024`) in a temporary
 folder. Then:
+- the point-mass reference as a whole process (its own empty compilation
+  cache), before and after the sweeps (the figure is their mean);
 - `python eval.py --run R --sweep speed` as a whole process, with an empty
   compilation cache (cold) and again with the one it filled (warm); the
   sweep's own time (printed by eval.py) is recorded too;
@@ -16,6 +20,7 @@ Saves benchmarks/results/bench_sweep.json.
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 import sys
@@ -43,6 +48,16 @@ def sweep_process(run: Path, cache: str, out: Path) -> dict:
     return {"process_wall_s": round(wall, 2), "sweep_s": inner}
 
 
+def point_mass_process() -> float:
+    """Wall seconds of the reference: Brax PPO on a point mass, 300k steps, whole process."""
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "point_mass_ppo.py")], capture_output=True,
+                         text=True, cwd=ROOT, env={**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"})
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr[-2000:])
+    return round(time.perf_counter() - t0, 2)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", default=None)
@@ -54,10 +69,18 @@ def main(argv=None) -> None:
         subprocess.run([sys.executable, str(ROOT / "train.py"), "--out", str(run)], check=True, capture_output=True,
                        cwd=ROOT)
     cache = str(work / "cache")
+    ref_before = point_mass_process()
     cold = sweep_process(run, cache, work / "cold")
     warm = sweep_process(run, cache, work / "warm")
-    print(f"eval.py --sweep speed: cold {cold['process_wall_s']:.1f} s (sweep {cold['sweep_s']:.1f} s), "
-          f"warm {warm['process_wall_s']:.1f} s (sweep {warm['sweep_s']:.1f} s)", flush=True)
+    ref_after = point_mass_process()
+    ref = round((ref_before + ref_after) / 2, 2)
+    for r in (cold, warm):
+        r["ratio_to_point_mass_ppo"] = round(r["process_wall_s"] / ref, 3)
+    print(f"point-mass Brax PPO, 300k steps, whole process: {ref_before:.1f} s before, {ref_after:.1f} s after",
+          flush=True)
+    print(f"eval.py --sweep speed: cold {cold['process_wall_s']:.1f} s ({cold['ratio_to_point_mass_ppo']:.2f} x; "
+          f"sweep {cold['sweep_s']:.1f} s), warm {warm['process_wall_s']:.1f} s "
+          f"({warm['ratio_to_point_mass_ppo']:.2f} x; sweep {warm['sweep_s']:.1f} s)", flush=True)
 
     from dronegates_jax.cli import prepare_jax_env
 
@@ -86,7 +109,9 @@ def main(argv=None) -> None:
     cells = len(MULTS) ** 2
     out = {"benchmark": "bench_sweep", "command": "python benchmarks/bench_sweep.py " + " ".join(argv or sys.argv[1:]),
            "machine": machine(), "grid": f"{len(MULTS)} x {len(MULTS)}", "episodes_per_cell": args.episodes,
-           "eval_py_cold": cold, "eval_py_warm": warm, "goal": "default sweep <= 15 s wall including compile",
+           "eval_py_cold": cold, "eval_py_warm": warm,
+           "point_mass_ppo_process_s": {"before": ref_before, "after": ref_after, "mean": ref},
+           "goal": "eval.py --sweep speed whole process: cold <= 1.0 x, warm <= 0.5 x the point-mass PPO run",
            "one_cell_episodes_per_s": round(args.episodes / t_one),
            "one_cell_mean_length": float(np.asarray(res["length"]).mean()),
            "all_cells_at_once_episodes_per_s": round(cells * args.episodes / t_all),
