@@ -125,12 +125,17 @@ def paper_horizon(state: EnvState, params: EnvParams) -> jax.Array:
     return jnp.clip(k, 0.0, params.max_horizon)
 
 
+def full_step(params: EnvParams) -> jax.Array:
+    """Distance (3,) m the drone covers in one step at full speed on each axis."""
+    return jnp.asarray(params.v_max) * params.drone_speed_mult * params.dt
+
+
 def reach_excess(k: jax.Array, centre: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
     """Steps the drone lacks to be at ``centre`` (..., 2) m [y, z] on the active
     gate's plane after ``k`` (...) steps, flying at full speed on each axis:
     max over x, y, z of (distance on that axis / distance per step) - k.
     <= 0 where it can be there in time."""
-    per_step = params.v_max * params.drone_speed_mult * params.dt  # (3,) m a step
+    per_step = full_step(params)
     dx = jnp.maximum(_target(state, params, true=False)[0] - state.pos[0], 0.0)
     lateral = jnp.max(jnp.abs(centre - state.pos[1:]) / per_step[1:], axis=-1)
     lateral = jnp.where(state.gates_passed >= params.num_gates, 0.0, lateral)  # the end: x only
@@ -212,14 +217,14 @@ def _crossing_prediction(state: EnvState, params: EnvParams):
     elif params.obs_mode == "oracle":
         k, truth = _oracle_intercept(active, state, params)
         pred = truth
-    elif params.obs_mode == "none":  # the gate is assumed to stay where it was seen
-        pred = state.meas
-        k = intercept_at_rest(pred, state, params)
-        truth = gates_lib.rollout_position(active, k, params)
     else:
-        path = _predicted_path(state, params)
-        k = intercept(path, state, params)
-        pred = path[k.astype(jnp.int32)]
+        if params.obs_mode == "none":  # the gate is assumed to stay where it was seen
+            pred = state.meas
+            k = intercept_at_rest(pred, state, params)
+        else:
+            path = _predicted_path(state, params)
+            k = intercept(path, state, params)
+            pred = path[k.astype(jnp.int32)]
         truth = gates_lib.rollout_position(active, k, params)
     done_all = state.gates_passed >= params.num_gates
     pred = jnp.where(done_all, state.pos[1:], pred)
@@ -260,7 +265,7 @@ def observation(state: EnvState, params: EnvParams, pred: jax.Array, k: jax.Arra
     pred3 = jnp.concatenate([target[:1], pred])
     avg = state.path_length / jnp.maximum(state.steps, 1) / params.dt
     gate_vel = jnp.where(done_all, 0.0, state.meas_vel)
-    per_step_x = params.v_max[0] * params.drone_speed_mult * params.dt
+    per_step_x = full_step(params)[0]
     parts = [
         scale(state.pos), scale(target),
         (jnp.linalg.norm(target - state.pos) / box[0])[None],

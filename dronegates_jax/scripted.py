@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, PACE, PACE_EARLY
+from dronegates_jax.env import CROSSING_OFFSET, GATES_PASSED, PACE, PACE_EARLY, full_step
 from dronegates_jax.params import EnvParams
 
 
@@ -24,7 +24,7 @@ def steer_to_prediction(obs: jax.Array, params: EnvParams, gap_slow: float = 0.2
     lined up."""
     box = jnp.asarray(params.box_size)
     offset = obs[..., CROSSING_OFFSET] * box / 2.0  # predicted crossing point - drone, m
-    per_step = jnp.asarray(params.v_max) * params.drone_speed_mult * params.dt  # m a step at full speed
+    per_step = full_step(params)
     lateral = jnp.clip(offset[..., 1:] / per_step[1:], -1.0, 1.0)
     if params.horizon_mode == "paper":
         gap = jnp.linalg.norm(offset[..., 1:], axis=-1)
