@@ -146,6 +146,7 @@ def main(argv=None) -> int:
     change = course_change(args)
     courses = [course(run, args.scenario, change) for run in runs]
     from dronegates_jax import evaluation, plots
+    from dronegates_jax.checkpoints import Progress
     from dronegates_jax.io import write_json
 
     key = jax.random.PRNGKey(args.seed)
@@ -155,7 +156,7 @@ def main(argv=None) -> int:
         per_run = []
         for i, run in enumerate(runs):
             def tick(done, total, success, i=i):
-                bar(_Tick(i * total + done, len(runs) * total, {"success_rate": success}))
+                bar(Progress(i * total + done, len(runs) * total, time.perf_counter() - t0, {"success_rate": success}))
             per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
                                                   args.episodes, progress=tick, devices=devices,
                                                   across_processes=True))
@@ -200,11 +201,6 @@ def main(argv=None) -> int:
               f"on {describe(args.scenario, change)} ({time.perf_counter() - t0:.1f} s)")
         print(f"wrote {path}")
     return 0
-
-
-class _Tick:
-    def __init__(self, done, total, metrics):
-        self.env_steps, self.total_steps, self.metrics = done, total, metrics
 
 
 def nominal(run):

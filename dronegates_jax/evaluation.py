@@ -219,11 +219,12 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     mine = range(index, -(-len(starts) // count) * count, count)
     results, successes = [], []
     for done, c in enumerate(mine, start=1):
-        sel = idx[starts[min(c, len(starts) - 1)]:][:chunk]
+        start = starts[min(c, len(starts) - 1)]
+        sel = idx[start:][:chunk]
         res = fn(place(jax.tree.map(lambda a: a[sel], grid)), place(keys[sel]))
         results.append({k: np.asarray(v) for k, v in res.items()})
         if progress is not None:
-            real = min(chunk, cells - starts[min(c, len(starts) - 1)]) if c < len(starts) else 0
+            real = min(chunk, cells - start) if c < len(starts) else 0  # a repeated chunk adds no cells
             successes.extend(np.mean(results[-1]["success"][:real], axis=-1).tolist())
             progress(min(done * chunk * count, cells), cells, float(np.mean(successes)) if successes else 0.0)
     if count > 1:

@@ -336,15 +336,12 @@ def test_eval_cli_errors_from_outside(tmp_path):
 
 
 def test_progress_line_names_its_unit_and_shows_only_the_metrics_it_has(capsys):
+    from dronegates_jax.checkpoints import Progress
     from dronegates_jax.cli import progress_printer
 
-    class Tick:
-        def __init__(self, done, total, metrics):
-            self.env_steps, self.total_steps, self.metrics = done, total, metrics
-
-    progress_printer("sweep", unit="cells")(Tick(6, 36, {"success_rate": 0.5}))
-    progress_printer("train")(Tick(1000, 4000, {"success_rate": 0.25, "episode_reward": 12.5}))
-    progress_printer("train")(Tick(0, 4000, {}))
+    progress_printer("sweep", unit="cells")(Progress(6, 36, 1.0, {"success_rate": 0.5}))
+    progress_printer("train")(Progress(1000, 4000, 1.0, {"success_rate": 0.25, "episode_reward": 12.5}))
+    progress_printer("train")(Progress(0, 4000, 0.0, {}))
     sweep, train, empty = capsys.readouterr().err.strip().splitlines()
     assert "  16.7%         6 cells | success  50.0% | " in sweep and "reward" not in sweep
     assert "  25.0%     1,000 steps | success  25.0% reward    12.5 | " in train
