@@ -180,11 +180,10 @@ def fit(params: dg.EnvParams, mode: str, data, baseline, steps: int, lr: float,
             ratio = jnp.mean(err) / b
             target = targets.get(dg.PATTERNS[pat], 1.0)
             total = total + (ratio + hinge * jax.nn.relu(ratio - target)) / len(data)
-            if mode == "imm" and ca is not None:
+            if mode == "imm" and ca is not None and separation > 0:
                 ca_prob[(g, pat)] = jnp.mean(probs[:, ca])
-        for g in {g for (g, _), _ in data} if separation > 0 and ca_prob else ():
-            if (g, man) in ca_prob and (g, bounce) in ca_prob:
-                total = total + separation * jax.nn.relu(sep_target - ca_prob[(g, man)] + ca_prob[(g, bounce)])
+        for g in sorted({g for (g, _) in ca_prob if (g, man) in ca_prob and (g, bounce) in ca_prob}):
+            total = total + separation * jax.nn.relu(sep_target - ca_prob[(g, man)] + ca_prob[(g, bounce)])
         return total
 
     opt = optax.adam(optax.exponential_decay(lr, steps, 0.1))  # lr -> lr / 10 over the fit
