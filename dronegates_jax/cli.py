@@ -28,18 +28,10 @@ def skip_final_collection() -> None:
     gc.freeze()
 
 
-def writable_dir(out: Path) -> Path:
-    """Creates ``out`` if needed and proves it takes a file, or fails (exit 2)
-    with a one-line message, before any long work starts."""
-    problem = unwritable(out)
-    if problem:
-        fail(problem)
-    return out
-
-
 def unwritable(out: Path) -> str | None:
-    """``writable_dir``'s check: creates ``out`` if needed and returns what is
-    wrong with it as a one-line message, or None when it takes a file."""
+    """Creates ``out`` if needed and returns what is wrong with it as a
+    one-line message, or None when it takes a file (checked before any long
+    work starts)."""
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write-test"
