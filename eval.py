@@ -126,9 +126,9 @@ def main(argv=None) -> int:
 
     import jax
 
-    if args.devices > jax.local_device_count():
-        distributed.agree(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} "
-                          "available")
+    # every process joins the check (a collective), whatever its own device count
+    distributed.agree(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} available"
+                      if args.devices > jax.local_device_count() else None)
     devices = jax.local_devices()[:args.devices]
 
     from dronegates_jax.run_folder import RunError, load_run
