@@ -48,12 +48,9 @@ def main(argv=None) -> None:
     cache = str(work / "cache")
     out: dict = {"benchmark": "bench_train", "command": "python benchmarks/bench_train.py " + " ".join(argv or sys.argv[1:]),
                  "machine": None}  # at the end: JAX here would take a GPU's memory from train.py's processes
-    said: list = []
-
     def label(run: dict) -> dict:
         """Prints once what train.py ran on (its summary.json's backend and device)."""
-        if not said:
-            said.append(True)
+        if "trained_on" not in out:
             s = run["summary"]
             out["trained_on"] = {"backend": s.get("backend"), "device": s.get("device")}
             print(f"train.py runs on backend {s.get('backend')}, device {s.get('device')}", flush=True)

@@ -24,7 +24,7 @@ MUTANTS = ROOT / "mutants" / "dronegates_jax"
 # The reward / termination / observation functions of env.py (and the crossing
 # time the observation carries); reset, the sensor model and the filter's
 # configuration are not targets.
-ENV_FUNCTIONS = ("step", "observation", "_target", "_lateral_potential", "_active_target_x", "lateral_shortfall",
+ENV_FUNCTIONS = ("step", "observation", "_target", "_lateral_potential", "lateral_shortfall",
                  "paper_horizon", "reach_excess", "intercept", "intercept_at_rest", "_oracle_intercept", "_crossing_prediction")
 TARGETS = {"geometry": None, "imm": None, "env": ENV_FUNCTIONS}  # None: every function of the module
 
@@ -106,9 +106,13 @@ def mutant_functions(module: str) -> dict[str, str]:
     return out
 
 
-def results(module: str) -> dict[str, int | None]:
-    meta = MUTANTS / f"{module}.py.meta"
-    return json.loads(meta.read_text())["exit_code_by_key"] if meta.is_file() else {}
+def results() -> dict[str, int | None]:
+    """mutant name -> mutmut's exit code (None: not run), over every target module."""
+    codes = {}
+    for module in TARGETS:
+        meta = MUTANTS / f"{module}.py.meta"
+        codes.update(json.loads(meta.read_text())["exit_code_by_key"] if meta.is_file() else {})
+    return codes
 
 
 def targets(which: str = "all") -> dict[str, tuple[str, str]]:
@@ -172,8 +176,9 @@ def diff(name: str, module: str) -> tuple[str, str]:
         return m.group(0).splitlines()[1:] if m else []
 
     orig, mutated = body(f"{mangled}__mutmut_orig"), body(name.rpartition(".")[2])
-    minus = [ln.strip() for ln in difflib.ndiff(orig, mutated) if ln.startswith("- ")]
-    plus = [ln.strip() for ln in difflib.ndiff(orig, mutated) if ln.startswith("+ ")]
+    lines = list(difflib.ndiff(orig, mutated))
+    minus = [ln.strip() for ln in lines if ln.startswith("- ")]
+    plus = [ln.strip() for ln in lines if ln.startswith("+ ")]
     return " / ".join(m[2:] for m in minus), " / ".join(p[2:] for p in plus)
 
 
@@ -186,9 +191,7 @@ def explain(module: str, function: str, before: str, after: str) -> str | None:
 
 def report(seconds: int | None) -> dict:
     chosen = targets()
-    codes = {}
-    for module in TARGETS:
-        codes.update(results(module))
+    codes = results()
     rows, counts = [], {}
     per_module = {module: {"total": 0, "killed": 0, "equivalent": 0, "not_checked": 0} for module in TARGETS}
     for name, (module, function) in sorted(chosen.items()):
@@ -241,9 +244,7 @@ def main(argv=None) -> int:
     if args.names:
         if not (MUTANTS / "env.py").is_file():
             generate()
-        codes = {}
-        for module in TARGETS:
-            codes.update(results(module))
+        codes = results()
         names = [n for n in sample(targets(args.names), args.sample) if codes.get(n) is None]
         print(" ".join(sorted(names)) if names else "--help")  # --help: nothing left to run
         return 0
