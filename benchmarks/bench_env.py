@@ -103,7 +103,7 @@ def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
             "best_steps_per_s": round(n * steps / min(times))}
 
 
-def breakdown(n: int, steps: int, repeats: int) -> dict:
+def breakdown(n: int, steps: int, repeats: int, whole: dict | None = None, reference: dict | None = None) -> dict:
     """Where the time of one imm step goes: the same scan over gate motion alone
     (3 gates per env) and over the IMM filter alone (one step per env), in ms
     per step of n envs, beside the whole env step."""
@@ -134,11 +134,12 @@ def breakdown(n: int, steps: int, repeats: int) -> dict:
             times.append(time.perf_counter() - t0)
         return round(1e3 * statistics.median(times) / steps, 4)
 
-    whole = measure(n, "imm", steps, repeats)
+    whole = whole or measure(n, "imm", steps, repeats)  # main's own rows at n where it measured them
+    reference = reference or point_mass(n, steps, repeats)
     out = {"num_envs": n, "env_step_ms": round(1e3 * whole["median_s"] / steps, 4),
            "gate_motion_ms": ms_per_step(gate_run, g0, params), "imm_step_ms": ms_per_step(imm_run, f0, jax.random.PRNGKey(1))}
     out["rest_ms"] = round(out["env_step_ms"] - out["gate_motion_ms"] - out["imm_step_ms"], 4)
-    out["point_mass_step_ms"] = round(1e3 * point_mass(n, steps, repeats)["median_s"] / steps, 4)
+    out["point_mass_step_ms"] = round(1e3 * reference["median_s"] / steps, 4)
     return out
 
 
@@ -164,7 +165,9 @@ def main(argv=None) -> None:
             print(f"{mode:6s} {n:6d} envs: {row['steps_per_s'] / 1e6:8.3f} M steps/s (median), "
                   f"{row['ratio_to_point_mass']:.4f} x the point mass, "
                   f"best {row['best_steps_per_s'] / 1e6:.3f} M, first call {row['first_call_s']:.1f} s", flush=True)
-    parts = breakdown(max(args.envs), args.steps, args.repeats)
+    n_max = max(args.envs)
+    imm_row = next((r for r in rows if r["num_envs"] == n_max and r["obs_mode"] == "imm"), None)
+    parts = breakdown(n_max, args.steps, args.repeats, imm_row, reference[n_max])
     print(f"breakdown at {parts['num_envs']} envs, ms per step: whole env step {parts['env_step_ms']}, "
           f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}, rest {parts['rest_ms']}; "
           f"point mass {parts['point_mass_step_ms']}", flush=True)
