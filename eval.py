@@ -117,11 +117,12 @@ def main(argv=None) -> int:
     if procs.several:
         distributed.agree_on_settings({k: v for k, v in vars(args).items()
                                        if k not in ("process_id", "connect_timeout", "cache")})
-        problem = None
-        if procs.writer:  # process 0 picks the newest run and writes the outputs
+
+        def writers_folders():  # process 0 picks the newest run and writes the outputs
             run_dirs, out, problem = folders(args)
-        distributed.agree(problem)
-        shared = distributed.broadcast_json([[str(d) for d in run_dirs], str(out)] if procs.writer else None)
+            return [[str(d) for d in run_dirs], str(out)], problem
+
+        shared = distributed.decided(writers_folders)
         run_dirs, out = [Path(d) for d in shared[0]], Path(shared[1])
 
     import jax

@@ -95,27 +95,21 @@ def main(argv=None) -> int:
     procs = distributed.start(launch)
     if procs.several:
         distributed.agree_on_settings({k: v for k, v in vars(args).items() if k not in LOCAL_FLAGS})
-        problem, out = None, None
-        if procs.writer:  # process 0 alone writes the run folder
+
+        def writers_folder():  # process 0 alone writes the run folder
             out, problem = run_folder(args, check=False)
-        distributed.agree(problem)
-        out = Path(distributed.broadcast_json(str(out) if procs.writer else None))
+            return str(out), problem
+
+        out = Path(distributed.decided(writers_folder))
 
     import dataclasses
 
-    from dronegates_jax.training import ConfigError, RunError, TrainConfig, resume_point
+    from dronegates_jax.training import ConfigError, RunError, TrainConfig
     from dronegates_jax.resume import shared_resume_point
 
     resume = None
     if args.resume:
-        point, problem = None, None
-        if procs.writer:
-            try:
-                point = resume_point(out)
-            except RunError as err:
-                problem = str(err)
-        distributed.agree(problem)
-        config, resume = shared_resume_point(out, point)
+        config, resume = shared_resume_point(out)
         if config.processes != procs.count:
             distributed.agree(f"--resume {out}: the run trained as {config.processes} process(es) and resumes only "
                               f"as {config.processes} (--num-processes {config.processes}), not {procs.count}")

@@ -312,6 +312,16 @@ def broadcast_json(value: Any) -> Any:
     return json.loads(broadcast_bytes(json.dumps(value).encode() if processes().writer else None))
 
 
+def decided(compute: Callable[[], tuple[Any, str | None]]) -> Any:
+    """Something process 0 alone decides (a collective): ``compute()`` runs on
+    process 0 and returns (a JSON-able value, what is wrong or None); every
+    process agrees on the problem (one line, exit 2 everywhere, ``agree``),
+    then gets process 0's value."""
+    value, problem = compute() if processes().writer else (None, None)
+    agree(problem)
+    return broadcast_json(value)
+
+
 def gather_trees(tree) -> list:
     """Every process's ``tree`` of host arrays (the same structure, shapes and
     dtypes on every process), in process order, as numpy (a collective: one

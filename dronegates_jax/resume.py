@@ -72,17 +72,25 @@ def _trainer_env_steps(data: bytes, where: Path) -> int:
                        "delete it to resume from policy.msgpack alone") from None
 
 
-def shared_resume_point(path: str | Path, point: tuple[TrainConfig, Resume] | None) -> tuple[TrainConfig, Resume]:
-    """``resume_point`` on every process of several (a collective): process 0
-    passes its own ``point`` (of ``path``) and sends the files it read to the
-    others, which read the same from a private copy (None for them), so no
-    other host needs a copy of the run folder."""
+def shared_resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
+    """``resume_point(path)`` on every process (a collective with several):
+    process 0 reads the run, and a ``RunError`` there ends every process with
+    its one line (``distributed.agree``; exit 2); it then sends the files it
+    read to the others, which read the same from a private copy, so no other
+    host needs a copy of the run folder."""
     import tempfile
 
     import msgpack
 
-    from dronegates_jax.distributed import broadcast_bytes, processes
+    from dronegates_jax.distributed import agree, broadcast_bytes, processes
 
+    point, problem = None, None
+    if processes().writer:
+        try:
+            point = resume_point(path)
+        except RunError as err:
+            problem = str(err)
+    agree(problem)
     if not processes().several:
         return point
     if processes().writer:
