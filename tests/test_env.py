@@ -670,7 +670,8 @@ def test_intercept_at_rest_is_the_search_over_a_constant_path():
         path = jnp.broadcast_to(centre, (env_lib.HORIZON_GRID, 2))
         k = float(rest(centre, s, p))
         assert k == float(search(path, s, p)), (i, cap, pos)
-        ks.append(k), caps.append(cap)
+        ks.append(k)
+        caps.append(cap)
     assert len(set(ks)) > 10 and any(k == 5.0 for k, c in zip(ks, caps) if c == 5.5)  # the cases vary
 
 
