@@ -46,6 +46,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # Every EnvParams passed as an argument, so one compile serves all values.
 jit_reset = jax.jit(dg.reset)
 jit_step = jax.jit(dg.step)
+# A batch of fresh episodes (keys (N, 2)): jitted, since an eager vmap of the
+# reset compiles each of its ops on its own (about 200 small programs, 5 s).
+jit_reset_batch = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))
 
 # The shared trained run: small, but enough to learn (tests/test_training.py
 # checks it beats the untrained policy by a margin).

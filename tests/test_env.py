@@ -13,7 +13,7 @@ from dronegates_jax import gates as gates_lib
 from dronegates_jax import imm
 from dronegates_jax.geometry import is_inside_boundaries
 
-from conftest import hand_state, jit_reset, jit_step, static_params, tree_allclose
+from conftest import hand_state, jit_reset, jit_reset_batch, jit_step, static_params, tree_allclose
 
 FWD = np.array([1.0, 0.0, 0.0], np.float32)  # NumPy: importing a test module starts no JAX backend
 HOVER = np.zeros(3, np.float32)
@@ -319,7 +319,7 @@ def test_vmap_equals_python_loop():
     n, T = 6, 12
     keys = jax.random.split(jax.random.PRNGKey(7), n)
     acts = rollout_actions(n, T)
-    obs_b, s_b = jax.vmap(dg.reset, in_axes=(0, None))(keys, p)
+    obs_b, s_b = jit_reset_batch(keys, p)
     vstep = jax.jit(jax.vmap(dg.step, in_axes=(0, 0, 0, None)))
     singles = [jit_reset(keys[i], p) for i in range(n)]
     for t in range(T):
@@ -333,7 +333,7 @@ def test_vmap_equals_python_loop():
             np.testing.assert_allclose(obs_b[i], obs_i, atol=1e-4)
             np.testing.assert_allclose(r_b[i], r_i, atol=1e-4)
             assert bool(d_b[i]) == bool(d_i)
-            tree_allclose(jax.tree.map(lambda a: a[i], s_b), s_i, atol=1e-4, rtol=1e-4)
+            tree_allclose(jax.tree.map(lambda a: np.asarray(a)[i], s_b), s_i, atol=1e-4, rtol=1e-4)
 
 
 def test_jit_equals_eager():

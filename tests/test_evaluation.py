@@ -16,6 +16,7 @@ import pytest
 import dronegates_jax as dg
 from dronegates_jax import evaluation
 from dronegates_jax.io import write_json
+from dronegates_jax.networks import make_policy_fn
 from dronegates_jax.scripted import steer_to_prediction
 from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
 from dronegates_jax.training import TrainConfig
@@ -127,6 +128,21 @@ def test_sweep_compiles_once_for_the_whole_grid():
     assert alone["success_rate"] == by[(3.0, 4.0)]["success_rate"]
 
 
+def test_policies_of_one_network_share_one_compile(loaded_run):
+    """A run's policy is a pytree of its parameters (make_policy_fn): evaluating
+    another run of the same network reuses the compiled rollout, and gives what
+    the same policy gives as a plain callable (compiled for it alone)."""
+    spec = loaded_run.config["spec"]
+    trained, untrained = loaded_run.policy, make_policy_fn(spec, params_template(spec))
+    params, key = loaded_run.env_params, jax.random.PRNGKey(4)
+    before = evaluation._rollout_of_policy_arg._cache_size()
+    a, b = (dg.evaluate(pol, params, key, 24) for pol in (trained, untrained))  # 24: no other test's count
+    assert evaluation._rollout_of_policy_arg._cache_size() == before + 1
+    assert a != b
+    plain = dg.evaluate(lambda obs: untrained(obs), params, key, 24)
+    assert plain == b
+
+
 # --- eval.py --------------------------------------------------------------------------
 
 
@@ -161,6 +177,7 @@ def assert_one_line_error(res, needle):
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.slow  # a whole sweep through eval.py
 def test_eval_cli_sweep_writes_csv_json_png(tmp_path, eval_main):
     run = make_run(tmp_path / "run")
     assert eval_main("--run", run, "--sweep", "speed", "--drone-mults", "1", "2", "--gate-mults", "1", "3",
@@ -207,6 +224,7 @@ def test_eval_cli_across_runs(tmp_path, eval_main, trained_run):
     assert per[1]["success_rate"] == alone["success_rate"] and per[1]["mean_return"] == alone["mean_return"]
 
 
+@pytest.mark.slow  # draws every figure of a run
 def test_figures_from_a_real_run(trained_run, tmp_path):
     from dronegates_jax import figures
 

@@ -54,9 +54,14 @@ def filterpy_twin(state: imm.IMMState, cfg: imm.IMMConfig) -> IMMEstimator:
     return IMMEstimator(filters, np.array(state.mode_probs), np.array(cfg.transition))
 
 
+# One jitted filter cycle for the module: eagerly, each of its ops would compile
+# on its own for every dtype and model set (about 100 small programs a test).
+STEP = jax.jit(imm.step)
+
+
 @pytest.fixture(scope="module")
 def jit_step():
-    return jax.jit(imm.step, static_argnums=())
+    return STEP
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -136,10 +141,10 @@ def test_transition_convention_row_is_from():
     # With no measurement, the predicted probabilities are mu @ T (rows = from).
     cfg = config64(transition=np.array([[0.0, 1.0], [0.0, 1.0]]), init_mode_probs=np.array([0.9, 0.1]))
     state = imm.init(jnp.zeros(2), cfg)
-    state = imm.step(state, jnp.zeros(2), cfg, False)
+    state = STEP(state, jnp.zeros(2), cfg, False)
     np.testing.assert_allclose(np.asarray(state.mode_probs), [0.0, 1.0], atol=1e-12)
     cfg = config64(transition=np.array([[0.8, 0.2], [0.4, 0.6]]), init_mode_probs=np.array([0.25, 0.75]))
-    state = imm.step(imm.init(jnp.zeros(2), cfg), jnp.zeros(2), cfg, False)
+    state = STEP(imm.init(jnp.zeros(2), cfg), jnp.zeros(2), cfg, False)
     np.testing.assert_allclose(np.asarray(state.mode_probs), np.array([0.25, 0.75]) @ cfg.transition, atol=1e-12)
 
 
@@ -180,7 +185,7 @@ def filtered_state(cfg, seed=5, steps=40):
     _, zs = manoeuvring_track(seed, steps, 0.05)
     state = imm.init(jnp.asarray(zs[0]), cfg)
     for z in zs[1:]:
-        state = imm.step(state, jnp.asarray(z), cfg)
+        state = STEP(state, jnp.asarray(z), cfg)
     return state
 
 
@@ -346,7 +351,7 @@ def test_a_float32_filter_stays_float32_with_float64_enabled(prediction):
     cfg = imm.IMMConfig(prediction=prediction, rates=np.zeros(2, np.float32))
     z = np.asarray([2.5, 1.5], np.float32)
     state = imm.init(z, cfg)
-    state = imm.step(imm.step(state, z + 0.01, cfg), z, cfg, False)
+    state = STEP(STEP(state, z + 0.01, cfg), z, cfg, False)
     assert {a.dtype for a in jax.tree.leaves(state)} == {np.dtype(np.float32)}
     assert {a.dtype for a in imm.model_matrices(cfg)} == {np.dtype(np.float32)}
     assert imm.predict(state, 5, cfg).dtype == jnp.float32
@@ -359,7 +364,7 @@ def test_the_filter_keeps_its_measurements_dtype_whatever_the_config_holds():
     cfg = config64()
     z = np.asarray([2.5, 1.5], np.float32)
     state = imm.init(z, cfg)
-    state = imm.step(state, np.asarray(z, np.float64) + 0.01, cfg)  # a float64 measurement is cast to it
+    state = STEP(state, np.asarray(z, np.float64) + 0.01, cfg)  # a float64 measurement is cast to it
     assert {a.dtype for a in jax.tree.leaves(state)} == {np.dtype(np.float32)}
     assert imm.predict(state, 3, cfg).dtype == jnp.float32
     assert imm.prediction_table(cfg, 8, jnp.float32).dtype == jnp.float32

@@ -20,7 +20,7 @@ from dronegates_jax.training import (PROBE_EPISODES, ConfigError, TrainConfig, e
                                      train)
 from dronegates_jax.evaluation import summarize
 
-from conftest import CACHE, SMALL, XLA_DEFAULTS, load_cli, one_error_line
+from conftest import CACHE, SMALL, XLA_DEFAULTS, jit_reset_batch, load_cli, one_error_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,7 +61,7 @@ def test_the_trained_policy_flies_the_course_in_a_plain_loop(trained):
         return jax.vmap(dg.step, in_axes=(0, 0, 0, None))(keys, state, run.policy(obs), params)
 
     key = jax.random.PRNGKey(2024)
-    obs, state = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(key, n), params)
+    obs, state = jit_reset_batch(jax.random.split(key, n), params)
     done, success = np.zeros(n, bool), np.zeros(n, bool)
     for _ in range(int(params.max_steps)):
         key, k = jax.random.split(key)
@@ -95,7 +95,7 @@ def test_run_folder_contents(trained):
 def test_load_run_reproduces_the_trained_policy_exactly(trained):
     out, result = trained
     run = load_run(out)
-    obs, _ = jax.vmap(dg.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(3), 64), run.env_params)
+    obs, _ = jit_reset_batch(jax.random.split(jax.random.PRNGKey(3), 64), run.env_params)
     for a, b in zip(jax.tree.leaves(run.params), jax.tree.leaves(result.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))  # bit for bit
     expect = jax.jit(make_policy_fn(result.spec, result.params))(obs)
@@ -390,11 +390,18 @@ def test_eval_cli_unknown_scenario_from_outside(trained, tmp_path):
     (["--set", "meas_dropot=0.5"], "did you mean meas_dropout?"),
     (["--scenario", "moon"], "--scenario 'moon' is unknown; use one of paper"),
 ])
-def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path):
-    res = run_cli(*args, "--out", str(tmp_path / "r"))
+def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+    line = one_error_line(capsys, lambda: load_cli("train").main([*args, "--out", str(tmp_path / "r")]))
+    assert needle in line, line
+
+
+def test_train_cli_bad_flag_from_outside(tmp_path):
+    """The same contract from a fresh process: exit 2, one line, no traceback."""
+    res = run_cli("--num-envs", "100", "--out", str(tmp_path / "r"))
     assert res.returncode == 2, res.stderr
     lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], res.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "cannot be split" in lines[0], res.stderr
     assert "Traceback" not in res.stderr
 
 
@@ -417,22 +424,22 @@ def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_
     assert sorted(p.name for p in (CACHE / "programs").glob("*.bin")) == stored  # nothing new stored
 
 
-def test_train_cli_resume_errors(tmp_path, trained):
+def test_train_cli_resume_errors(tmp_path, trained, capsys, monkeypatch):
     out, _ = trained
-    res = run_cli("--resume", str(tmp_path / "nothing"))
-    assert res.returncode == 2 and "not a run folder" in res.stderr
-    res = run_cli("--resume", str(out), "--out", str(tmp_path / "elsewhere"))
-    assert res.returncode == 2 and "drop --out" in res.stderr
-    res = run_cli("--out", str(out))
-    assert res.returncode == 2 and "already holds files" in res.stderr
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
+
+    def error(*args):
+        return one_error_line(capsys, lambda: load_cli("train").main([str(a) for a in args]))
+
+    assert "not a run folder" in error("--resume", tmp_path / "nothing")
+    assert "drop --out" in error("--resume", out, "--out", tmp_path / "elsewhere")
+    assert "already holds files" in error("--out", out)
     import shutil
 
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     (copy / "trainer_state.msgpack").write_bytes(b"\x00truncated")
-    res = run_cli("--resume", str(copy), "--timesteps", "1000")
-    lines = res.stderr.strip().splitlines()
-    assert res.returncode == 2 and len(lines) == 1 and "not a readable trainer state" in lines[0], res.stderr
+    assert "not a readable trainer state" in error("--resume", copy, "--timesteps", "1000")
 
 
 @pytest.mark.slow
