@@ -144,8 +144,15 @@ def evaluate(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: in
     prediction's mean error at crossing time (m), the feasible fraction, and
     for each its std over ``batches`` equal slices of the episodes."""
     params.validate()
-    run = jax.jit(rollout, static_argnums=(0, 3, 4))
+    # A run's policy (load_run, make_policy_fn) is a pytree of its parameters:
+    # an argument of one program for every run of that network. Any other
+    # callable is a static argument, its program compiled for it alone.
+    run = _rollout_of_policy_arg if isinstance(policy, jax.tree_util.Partial) else _rollout_of_static_policy
     return summarize_batches(run(policy, params, key, num_episodes, int(params.max_steps)), batches)
+
+
+_rollout_of_policy_arg = jax.jit(rollout, static_argnums=(3, 4))
+_rollout_of_static_policy = jax.jit(rollout, static_argnums=(0, 3, 4))
 
 
 # --- speed sweep (Figure 9) --------------------------------------------------------------

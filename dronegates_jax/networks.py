@@ -9,12 +9,13 @@ observations are (..., OBS_SIZE) float32, actions (..., 3) in [-1, 1].
 from __future__ import annotations
 
 import dataclasses
-import functools
+import json
 import math
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from dronegates_jax import env as core
 from dronegates_jax._brax import ppo_networks, running_statistics
@@ -100,7 +101,19 @@ def network_factory(spec: dict[str, Any]) -> Callable:
 
 def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
     """Deterministic, jittable apply(params, obs (..., OBS_SIZE)) -> action in [-1, 1].
-    Parameters are an argument, so one compile serves every checkpoint."""
+    Parameters are an argument, so one compile serves every checkpoint. Equal
+    specs give the same function object, so that policies of one network shape
+    are one program to jit (``make_policy_fn``)."""
+    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in spec.items()}, sort_keys=True)
+    if key not in _APPLY_FNS:
+        _APPLY_FNS[key] = _build_apply_fn(spec)
+    return _APPLY_FNS[key]
+
+
+_APPLY_FNS: dict[str, Callable[[Any, jax.Array], jax.Array]] = {}  # by spec, as JSON
+
+
+def _build_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
     preprocess = running_statistics.normalize if spec["normalize_observations"] else None
     nets = network_factory(spec)(core.OBS_SIZE, 3, preprocess_observations_fn=preprocess)
     make_inference = ppo_networks.make_inference_fn(nets)
@@ -114,6 +127,11 @@ def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]
 
 
 def make_policy_fn(spec: dict[str, Any], params) -> Callable[[jax.Array], jax.Array]:
-    """Deterministic, jittable policy obs (..., OBS_SIZE) -> action (..., 3) in [-1, 1]."""
-    apply = make_apply_fn(spec)
-    return functools.partial(apply, params)
+    """Deterministic, jittable policy obs (..., OBS_SIZE) -> action (..., 3) in [-1, 1]:
+    a ``jax.tree_util.Partial`` of ``make_apply_fn(spec)`` over ``params``, i.e. a
+    pytree whose leaves are the parameters, so a jitted function that takes it
+    as an argument (``evaluation.evaluate``) compiles once for every policy of
+    that spec instead of once per set of parameters. Its leaves are device
+    arrays of fixed dtype: a NumPy leaf (a loaded run's) or a weakly typed one
+    (a fresh initialisation's) would be another signature, another compile."""
+    return jax.tree_util.Partial(make_apply_fn(spec), jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), params))
