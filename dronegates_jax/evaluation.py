@@ -145,8 +145,10 @@ def evaluate(policy: Policy, params: EnvParams, key: jax.Array, num_episodes: in
     for each its std over ``batches`` equal slices of the episodes."""
     params.validate()
     # A run's policy (load_run, make_policy_fn) is a pytree of its parameters:
-    # an argument of one program for every run of that network. Any other
-    # callable is a static argument, its program compiled for it alone.
+    # an argument of one program for every run of that network. So is any
+    # jax.tree_util.Partial (its arguments must then be arrays or pytrees of
+    # them, as jit requires); any other callable is a static argument, its
+    # program compiled for it alone.
     run = _rollout_of_policy_arg if isinstance(policy, jax.tree_util.Partial) else _rollout_of_static_policy
     return summarize_batches(run(policy, params, key, num_episodes, int(params.max_steps)), batches)
 
@@ -169,11 +171,23 @@ def speed_grid(params: EnvParams, drone_mults, gate_mults) -> EnvParams:
 
 def make_sweep_fn(policy: Policy, num_episodes: int, horizon: int):
     """jitted (grid params with leading axis C, keys (C, 2)) -> per-episode results
-    (C, num_episodes): one compile for any chunk of C cells."""
+    (C, num_episodes): one compile for any chunk of C cells; for a run's policy
+    (a pytree of its parameters, as in ``evaluate``) one for every run of that
+    network too."""
+    if isinstance(policy, jax.tree_util.Partial):
+        return lambda grid, keys: _sweep_of_policy_arg(policy, grid, keys, num_episodes, horizon)
+
     def one(p, k):
         return rollout(policy, p, k, num_episodes, horizon, pred_error=False)
 
     return jax.jit(jax.vmap(one))
+
+
+def _sweep_cells(policy: Policy, grid: EnvParams, keys: jax.Array, num_episodes: int, horizon: int):
+    return jax.vmap(lambda p, k: rollout(policy, p, k, num_episodes, horizon, pred_error=False))(grid, keys)
+
+
+_sweep_of_policy_arg = jax.jit(_sweep_cells, static_argnums=(3, 4))
 
 
 def _cell_sharding(devices):

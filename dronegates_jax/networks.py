@@ -101,16 +101,20 @@ def network_factory(spec: dict[str, Any]) -> Callable:
 
 def make_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
     """Deterministic, jittable apply(params, obs (..., OBS_SIZE)) -> action in [-1, 1].
-    Parameters are an argument, so one compile serves every checkpoint. Equal
-    specs give the same function object, so that policies of one network shape
-    are one program to jit (``make_policy_fn``)."""
-    key = json.dumps({k: list(v) if isinstance(v, tuple) else v for k, v in spec.items()}, sort_keys=True)
+    Parameters are an argument, so one compile serves every checkpoint. Specs
+    equal in ``NETWORK_KEYS`` give the same function object, so that policies of
+    one network are one program to jit (``make_policy_fn``), whatever the
+    training settings were."""
+    key = json.dumps([spec.get(k) for k in NETWORK_KEYS], default=float)  # tuples as lists
     if key not in _APPLY_FNS:
         _APPLY_FNS[key] = _build_apply_fn(spec)
     return _APPLY_FNS[key]
 
 
-_APPLY_FNS: dict[str, Callable[[Any, jax.Array], jax.Array]] = {}  # by spec, as JSON
+# What network_factory and the apply function read of a spec: nothing else may
+# change the network (tests/test_networks.py checks each one does).
+NETWORK_KEYS = ("hidden", "activation", "distribution", "init", "forward_bias", "aim_gain", "normalize_observations")
+_APPLY_FNS: dict[str, Callable[[Any, jax.Array], jax.Array]] = {}
 
 
 def _build_apply_fn(spec: dict[str, Any]) -> Callable[[Any, jax.Array], jax.Array]:
@@ -134,4 +138,5 @@ def make_policy_fn(spec: dict[str, Any], params) -> Callable[[jax.Array], jax.Ar
     that spec instead of once per set of parameters. Its leaves are device
     arrays of fixed dtype: a NumPy leaf (a loaded run's) or a weakly typed one
     (a fresh initialisation's) would be another signature, another compile."""
-    return jax.tree_util.Partial(make_apply_fn(spec), jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), params))
+    fixed = jax.tree.map(lambda x: x if isinstance(x, jax.core.Tracer) else jnp.asarray(np.asarray(x)), params)
+    return jax.tree_util.Partial(make_apply_fn(spec), fixed)

@@ -129,7 +129,7 @@ def test_sweep_compiles_once_for_the_whole_grid():
 
 
 def test_policies_of_one_network_share_one_compile(loaded_run):
-    """A run's policy is a pytree of its parameters (make_policy_fn): evaluating
+    """A run's policy is a pytree of its parameters (make_policy_fn): evaluating or sweeping
     another run of the same network reuses the compiled rollout, and gives what
     the same policy gives as a plain callable (compiled for it alone)."""
     spec = loaded_run.config["spec"]
@@ -139,8 +139,23 @@ def test_policies_of_one_network_share_one_compile(loaded_run):
     a, b = (dg.evaluate(pol, params, key, 24) for pol in (trained, untrained))  # 24: no other test's count
     assert evaluation._rollout_of_policy_arg._cache_size() == before + 1
     assert a != b
-    plain = dg.evaluate(lambda obs: untrained(obs), params, key, 24)
-    assert plain == b
+    # every outcome the same; sums of floats (returns, errors) to float32 rounding, since
+    # the plain callable's program has the parameters folded in as constants (and the
+    # trained run's normaliser divides by them; the untrained one's is the identity)
+    plain = dg.evaluate(lambda obs: trained(obs), params, key, 24)
+    assert set(plain) == set(a)
+    for k, v in a.items():
+        exact = k.startswith(("success", "ended_", "mean_gates", "mean_episode_length", "episodes"))
+        assert plain[k] == (v if exact else pytest.approx(v, rel=1e-5, abs=1e-6)), k
+    # the speed sweep alike: one compile for both runs, each cell what evaluate gives it
+    before = evaluation._sweep_of_policy_arg._cache_size()
+    rows = [evaluation.sweep_speed(pol, params, key, [2.0], [1.0], num_episodes=24) for pol in (trained, untrained)]
+    assert evaluation._sweep_of_policy_arg._cache_size() == before + 1
+    cell = params.replace(drone_speed_mult=2.0, gate_speed_mult=1.0)
+    for pol, (row,) in zip((trained, untrained), rows):
+        alone = dg.evaluate(pol, cell, jax.random.split(key, 1)[0], 24)
+        assert (row["success_rate"], row["mean_return"]) == (alone["success_rate"], alone["mean_return"])
+    assert rows[0] != rows[1]
 
 
 # --- eval.py --------------------------------------------------------------------------

@@ -48,3 +48,37 @@ def test_priors_with_the_paper_presets_gaussian():
     # SB3's initialisation scales the mean head by 0.01, so the untrained network adds ~1e-4:
     # the mean is the priors (forward bias + 1.02 x the pace on x, 5 * 0.04 on y)
     np.testing.assert_allclose(action, [0.5 + 1.02 * 0.25, 0.2, 0.0], atol=1e-3)
+
+
+class _Reads(dict):
+    """A spec that records which of its keys are read."""
+
+    def __init__(self, *a):
+        super().__init__(*a)
+        self.read = set()
+
+    def __getitem__(self, k):
+        self.read.add(k)
+        return super().__getitem__(k)
+
+    def get(self, k, default=None):
+        self.read.add(k)
+        return super().get(k, default)
+
+
+def test_the_apply_function_is_shared_by_specs_of_one_network_only():
+    from dronegates_jax import networks
+
+    for preset in ("fast", "paper"):
+        spec = _Reads(TrainConfig(preset=preset).resolved())
+        apply = networks._build_apply_fn(spec)
+        params = params_template(dict(spec))
+        apply(params, jnp.zeros((2, dg.OBS_SIZE)))
+        # building, initialising and applying the network reads nothing the memo key leaves out
+        assert spec.read <= set(networks.NETWORK_KEYS), spec.read - set(networks.NETWORK_KEYS)
+    spec = TrainConfig().resolved()
+    assert make_apply_fn(spec) is make_apply_fn(dict(spec, learning_rate=1.0, batch_size=8, num_envs=16))
+    changed = dict(hidden=(8, 8), activation="relu", distribution="normal", init="sb3", forward_bias=0.5,
+                   aim_gain=0.0, normalize_observations=False)
+    assert set(changed) == set(networks.NETWORK_KEYS)
+    assert len({id(make_apply_fn(dict(spec, **{k: v}))) for k, v in changed.items()} | {id(make_apply_fn(spec))}) == 8

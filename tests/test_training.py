@@ -397,11 +397,13 @@ def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path, capsys
 
 
 def test_train_cli_bad_flag_from_outside(tmp_path):
-    """The same contract from a fresh process: exit 2, one line, no traceback."""
-    res = run_cli("--num-envs", "100", "--out", str(tmp_path / "r"))
+    """The same contract from a fresh process: exit 2, one line, no traceback
+    (and the device check made before JAX starts, which only a fresh process reaches)."""
+    res = run_cli("--devices", "64", "--out", str(tmp_path / "r"))
     assert res.returncode == 2, res.stderr
     lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "cannot be split" in lines[0], res.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: --devices 64 asks for more devices than this CPU-only host"), \
+        res.stderr
     assert "Traceback" not in res.stderr
 
 
