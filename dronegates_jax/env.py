@@ -150,20 +150,9 @@ def intercept(path: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
     predicted centre (``reach_excess`` <= 0); where no k is, the one it misses
     by the fewest steps."""
     ks = jnp.arange(path.shape[0], dtype=jnp.float32)
-    return first_reachable(jnp.where(ks <= params.max_horizon, reach_excess(ks, path, state, params), jnp.inf))
-
-
-def first_reachable(excess: jax.Array) -> jax.Array:
-    """The row ``intercept`` picks from ``excess`` (..., K) (steps): the first k
-    with excess <= 0, else the first k of least excess (a NaN counting as
-    least, as argmin's does); float32. Min-reductions over where(...) instead
-    of argmax / argmin, which XLA:CPU runs as a reduce over (value, index)
-    pairs: the same k in about a third of the time at 8,192 x 128."""
-    ks = jnp.arange(excess.shape[-1], dtype=jnp.float32)
-    first = jnp.min(jnp.where(excess <= 0.0, ks, jnp.inf), axis=-1)
-    ranked = jnp.where(jnp.isnan(excess), -jnp.inf, excess)
-    least = jnp.min(jnp.where(ranked == jnp.min(ranked, axis=-1, keepdims=True), ks, jnp.inf), axis=-1)
-    return jnp.where(first < jnp.inf, first, least)
+    excess = jnp.where(ks <= params.max_horizon, reach_excess(ks, path, state, params), jnp.inf)
+    feasible = excess <= 0.0
+    return jnp.where(jnp.any(feasible), jnp.argmax(feasible), jnp.argmin(excess)).astype(jnp.float32)
 
 
 def intercept_at_rest(centre: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:

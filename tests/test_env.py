@@ -675,31 +675,6 @@ def test_intercept_at_rest_is_the_search_over_a_constant_path():
     assert len(set(ks)) > 10 and any(k == 5.0 for k, c in zip(ks, caps) if c == 5.5)  # the cases vary
 
 
-def test_first_reachable_is_argmax_of_feasible_else_argmin_of_excess():
-    # against NumPy's argmax / argmin row by row on a batch: excess drawn on a
-    # coarse grid (ties, and rows with no k <= 0), +inf rows beyond a cap, and NaNs
-    rng = np.random.default_rng(11)
-    rows = rng.integers(-2, 12, size=(400, 128)).astype(np.float32) * 0.5 + 0.25
-    rows[::3] = np.abs(rows[::3]) + 0.25  # nothing reachable: the least excess decides
-    rows[::5, 60:] = np.inf
-    rows[7] = np.inf  # every k past the cap
-    rows[::11, rng.integers(0, 128, size=rows[::11].shape[0])] = np.nan
-    rows[13, :] = np.nan
-    rows[17, 40], rows[19, 30], rows[23, 90] = 0.0, -0.0, -np.inf  # reachable exactly at 0, and -inf
-    rows[17, :40] = rows[19, :30] = rows[23, :90] = 3.0
-    got = np.asarray(jax.jit(env_lib.first_reachable)(jnp.asarray(rows)))
-    feasible = rows <= 0.0
-    expect = np.where(feasible.any(axis=1), feasible.argmax(axis=1), np.argmin(rows, axis=1))  # argmin: first NaN
-    np.testing.assert_array_equal(got, expect.astype(np.float32))
-    assert got[[17, 19, 23]].tolist() == [40.0, 30.0, 90.0]
-    assert got.dtype == np.float32 and len(set(got.tolist())) > 20  # the cases vary
-    # and the expression it replaced, on the rows with at most one NaN (with several,
-    # which NaN argmin returns is its reduction order's choice)
-    one_nan = np.isnan(rows).sum(axis=1) <= 1
-    old = jax.jit(jax.vmap(lambda e: jnp.where(jnp.any(e <= 0.0), jnp.argmax(e <= 0.0), jnp.argmin(e))))
-    np.testing.assert_array_equal(got[one_nan], np.asarray(old(jnp.asarray(rows[one_nan]))).astype(np.float32))
-
-
 def test_intercept_of_an_approaching_path_by_hand():
     # The predicted centre comes 0.05 m a step closer in y from 1 m to the side:
     # lateral need 10 - 0.5 k steps, x needs 0.5 / 0.15 = 3.3: the earliest k
