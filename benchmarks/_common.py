@@ -62,6 +62,16 @@ def steady_sps(rows: list[dict]) -> float:
     return (float(b["env_steps"]) - float(a["env_steps"])) / (float(b["wall_seconds"]) - float(a["wall_seconds"]))
 
 
+def point_mass_process() -> float:
+    """Wall seconds of the reference: Brax PPO on a point mass, 300k steps, whole process."""
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "point_mass_ppo.py")], capture_output=True,
+                         text=True, cwd=ROOT, env={**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"})
+    if res.returncode != 0:
+        raise RuntimeError(res.stderr[-2000:])
+    return round(time.perf_counter() - t0, 2)
+
+
 def save_json(name: str, payload: dict) -> Path:
     """Writes benchmarks/results/<name>.json atomically and returns its path."""
     from dronegates_jax.io import write_json

@@ -20,7 +20,6 @@ Saves benchmarks/results/bench_sweep.json.
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import subprocess
 import sys
@@ -31,7 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, save_json  # noqa: E402
+from benchmarks._common import machine, point_mass_process, save_json  # noqa: E402
 
 MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
 
@@ -46,16 +45,6 @@ def sweep_process(run: Path, cache: str, out: Path) -> dict:
         raise RuntimeError(res.stderr[-2000:])
     inner = float(re.search(r"run\(s\) in ([0-9.]+) s", res.stdout).group(1))
     return {"process_wall_s": round(wall, 2), "sweep_s": inner}
-
-
-def point_mass_process() -> float:
-    """Wall seconds of the reference: Brax PPO on a point mass, 300k steps, whole process."""
-    t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "point_mass_ppo.py")], capture_output=True,
-                         text=True, cwd=ROOT, env={**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"})
-    if res.returncode != 0:
-        raise RuntimeError(res.stderr[-2000:])
-    return round(time.perf_counter() - t0, 2)
 
 
 def main(argv=None) -> None:

@@ -11,7 +11,9 @@ process, and peak memory is that process's), with its summary.json read back.
 - timing: the same command with an empty compilation cache (cold, --cold-runs
   times, each its own empty cache), then again on the cache the first filled
   (warm, --warm-runs times): medians, min and max, and whether every run wrote
-  the same policy bytes.
+  the same policy bytes; beside them, before and after, the reference Brax PPO
+  point-mass run (benchmarks/point_mass_ppo.py, whole process) and each
+  median's ratio to it.
 - scaling: --num-envs 256, 1024, 4096, each run twice on one cache (the
   second measured, with its programs loaded): steady training steps/s (env
   steps between the first and last epoch-end over the wall time between
@@ -32,7 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import RESULTS, describe, machine, save_json, steady_sps, train_process  # noqa: E402
+from benchmarks._common import RESULTS, describe, machine, point_mass_process, save_json, steady_sps, train_process  # noqa: E402
 
 
 def main(argv=None) -> None:
@@ -58,10 +60,15 @@ def main(argv=None) -> None:
     if "timing" in args.parts:
         # Repeated: on this shared 2-core VM one process's wall time varies by
         # ~15 % from run to run; the goal is read on the medians.
+        # The reference beside them (this machine's speed drifts 3x from hour to
+        # hour): Brax PPO on a point mass, 300k steps, whole process, before and after.
+        ref_before = point_mass_process()
         colds = [label(train_process(["--num-envs", "1024"], work / f"cold{i}", str(work / f"cold-cache{i}")))
                  for i in range(args.cold_runs)]
         warms = [train_process(["--num-envs", "1024"], work / f"warm{i}", str(work / "cold-cache0"))
                  for i in range(args.warm_runs)]
+        ref_after = point_mass_process()
+        ref = (ref_before + ref_after) / 2
 
         def stats(runs, key):
             values = [r["process_wall_s"] if key == "process" else r["summary"][key] for r in runs]
@@ -75,8 +82,16 @@ def main(argv=None) -> None:
             "same_policy": len({(work / f"{n}/policy.msgpack").read_bytes()
                                 for n in [f"cold{i}" for i in range(len(colds))] +
                                 [f"warm{i}" for i in range(len(warms))]}) == 1,
-            "goal": "warm <= 10 s, cold <= 20 s (medians)"}
+            "goal": "warm <= 10 s, cold <= 20 s (medians)",
+            "point_mass_ppo_process_s": {"before": ref_before, "after": ref_after, "mean": ref},
+            "success_rate": statistics.median(r["summary"]["success_rate"] for r in colds + warms),
+            "ratio_goal": "cold <= 1.3 x, warm <= 0.66 x the point-mass PPO run, with the same success"}
         t = out["timing"]
+        t["cold_ratio_to_point_mass_ppo"] = round(t["cold_process_s"]["median"] / ref, 3)
+        t["warm_ratio_to_point_mass_ppo"] = round(t["warm_process_s"]["median"] / ref, 3)
+        print(f"point-mass Brax PPO, 300k steps, whole process: {ref_before:.1f} s before, {ref_after:.1f} s after; "
+              f"train.py cold {t['cold_ratio_to_point_mass_ppo']:.2f} x, warm {t['warm_ratio_to_point_mass_ppo']:.2f} x, "
+              f"success {100 * t['success_rate']:.1f} %", flush=True)
         print(f"timing: cold median {t['cold_process_s']['median']:.1f} s {t['cold_process_s']['runs']} "
               f"(compile {t['cold_compile_s']['median']:.1f} s), warm median {t['warm_process_s']['median']:.1f} s "
               f"{t['warm_process_s']['runs']} (compile {t['warm_compile_s']['median']:.1f} s, programs "
