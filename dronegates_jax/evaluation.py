@@ -176,11 +176,7 @@ def make_sweep_fn(policy: Policy, num_episodes: int, horizon: int):
     network too."""
     if isinstance(policy, jax.tree_util.Partial):
         return lambda grid, keys: _sweep_of_policy_arg(policy, grid, keys, num_episodes, horizon)
-
-    def one(p, k):
-        return rollout(policy, p, k, num_episodes, horizon, pred_error=False)
-
-    return jax.jit(jax.vmap(one))
+    return jax.jit(lambda grid, keys: _sweep_cells(policy, grid, keys, num_episodes, horizon))
 
 
 def _sweep_cells(policy: Policy, grid: EnvParams, keys: jax.Array, num_episodes: int, horizon: int):

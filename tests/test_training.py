@@ -271,6 +271,12 @@ def metric_columns(folder):
     return [[r.split(",")[i] for i in keep] for r in rows]
 
 
+def train_cli_error(capsys, *args) -> str:
+    """train.py's main() in this process on ``args``: it must exit 2 with one
+    line ``error: ...``, which is returned (conftest.one_error_line)."""
+    return one_error_line(capsys, lambda: load_cli("train").main([str(a) for a in args]))
+
+
 def run_cli(*args, cwd=ROOT, script="train.py"):
     return subprocess.run([sys.executable, str(ROOT / script), *args], capture_output=True, text=True,
                           cwd=cwd, timeout=120)
@@ -292,7 +298,7 @@ def run_cli(*args, cwd=ROOT, script="train.py"):
 def test_train_cli_bad_sets_exit_2_with_one_line(args, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")  # prepare_jax_env sets it; restored afterwards
     out = [] if "--resume" in args else ["--out", str(tmp_path / "r")]
-    line = one_error_line(capsys, lambda: load_cli("train").main([*args, *out]))
+    line = train_cli_error(capsys, *args, *out)
     assert needle in line, line
 
 
@@ -302,8 +308,7 @@ def test_train_cli_refuses_a_key_the_preset_and_envparams_both_claim(tmp_path, c
 
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
     monkeypatch.setitem(PRESETS, "fast", {**FAST, "max_steps": 100})
-    line = one_error_line(capsys, lambda: load_cli("train").main(["--set", "max_steps=150", "--out",
-                                                                  str(tmp_path / "r")]))
+    line = train_cli_error(capsys, "--set", "max_steps=150", "--out", tmp_path / "r")
     assert "both an EnvParams field and a setting of the fast preset; write env.max_steps=VALUE" in line
 
 
@@ -392,7 +397,7 @@ def test_eval_cli_unknown_scenario_from_outside(trained, tmp_path):
 ])
 def test_train_cli_bad_flags_exit_2_with_one_line(args, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
-    line = one_error_line(capsys, lambda: load_cli("train").main([*args, "--out", str(tmp_path / "r")]))
+    line = train_cli_error(capsys, *args, "--out", tmp_path / "r")
     assert needle in line, line
 
 
@@ -429,19 +434,15 @@ def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_
 def test_train_cli_resume_errors(tmp_path, trained, capsys, monkeypatch):
     out, _ = trained
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
-
-    def error(*args):
-        return one_error_line(capsys, lambda: load_cli("train").main([str(a) for a in args]))
-
-    assert "not a run folder" in error("--resume", tmp_path / "nothing")
-    assert "drop --out" in error("--resume", out, "--out", tmp_path / "elsewhere")
-    assert "already holds files" in error("--out", out)
+    assert "not a run folder" in train_cli_error(capsys, "--resume", tmp_path / "nothing")
+    assert "drop --out" in train_cli_error(capsys, "--resume", out, "--out", tmp_path / "elsewhere")
+    assert "already holds files" in train_cli_error(capsys, "--out", out)
     import shutil
 
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     (copy / "trainer_state.msgpack").write_bytes(b"\x00truncated")
-    assert "not a readable trainer state" in error("--resume", copy, "--timesteps", "1000")
+    assert "not a readable trainer state" in train_cli_error(capsys, "--resume", copy, "--timesteps", "1000")
 
 
 @pytest.mark.slow
