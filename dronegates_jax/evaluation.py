@@ -196,15 +196,28 @@ def _cell_sharding(devices):
     return lambda tree: jax.device_put(tree, sharding)
 
 
+SWEEP_EPISODES_PER_CALL = 3072
+"""Episodes per compiled call of the sweep by default (3 cells of 1,024): fewer
+cells a call wait less on each other's long episodes, more use the batch
+better. The default 6 x 6 grid of 1,024 episodes, warm, in one process
+(2026-12-17): 6 cells a call 17.0 s, 3 cells 12.6 s, 2 cells 13.3 s, 1 cell 14.7 s."""
+
+
 def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, gate_mults,
                 num_episodes: int = 1024, batches: int = 8, chunk: int | None = None,
                 progress: Callable[[int, int, float], None] | None = None, devices=None,
                 across_processes: bool = False) -> list[dict[str, float]]:
     """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
 
-    The grid is vmapped over EnvParams, ``chunk`` cells per call (default: one
-    row of drone multipliers, rounded up to a multiple of the devices), every
-    call the same shape, so the whole grid compiles once. With several local
+    The grid is vmapped over EnvParams, ``chunk`` cells per call (default:
+    ``SWEEP_EPISODES_PER_CALL`` episodes' worth, rounded up to a multiple of
+    the devices), every call the same shape, so the whole grid compiles once.
+    The cells are taken column by column (one drone multiplier, the gate
+    multipliers in order): a call runs until its longest episode ends, and how
+    long an episode lasts is mostly the drone's speed, so a chunk of like cells
+    does not wait on the slowest drone's episodes (row by row, every chunk did).
+    Each cell has its own key and a finished episode is frozen, so a cell's
+    results do not depend on the chunk it is in. With several local
     devices (``devices``, default all) each chunk's cells are sharded across
     them (jax.sharding; the vmapped program is partitioned along cells).
     With ``across_processes`` (jax.distributed; every process calls it) the
@@ -221,14 +234,16 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     grid = speed_grid(params, drone_mults, gate_mults)
     cells = len(drone_mults) * len(gate_mults)
     devices = jax.local_devices() if devices is None else devices
-    chunk = chunk or len(drone_mults)
+    chunk = chunk or max(1, round(SWEEP_EPISODES_PER_CALL / num_episodes))
     chunk = -(-chunk // len(devices)) * len(devices)  # whole cells per device
     horizon = int(params.max_steps)
     fn = make_sweep_fn(policy, num_episodes, horizon)
     keys = jax.random.split(key, cells)
     place = _cell_sharding(devices)
     padded = -(-cells // chunk) * chunk
-    idx = np.minimum(np.arange(padded), cells - 1)  # pad the last chunk by repeating a cell
+    # column-major: cells of one drone multiplier together (row-major index i = gate * D + drone)
+    order = np.argsort(np.arange(cells) % len(drone_mults), kind="stable")
+    idx = order[np.minimum(np.arange(padded), cells - 1)]  # pad the last chunk by repeating a cell
     starts = list(range(0, padded, chunk))
     share = processes() if across_processes else None
     count, index = (share.count, share.index) if share else (1, 0)
@@ -247,7 +262,7 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     if count > 1:
         every = gather_trees(results)
         results = [every[c % count][c // count] for c in range(len(starts))]
-    rows = []
+    rows = {}
     for start, res in zip(starts, results):
         for j, cell in enumerate(idx[start:start + chunk]):
             if start + j >= cells:
@@ -255,5 +270,5 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
             row = {"drone_speed_mult": float(np.asarray(grid.drone_speed_mult)[cell]),
                    "gate_speed_mult": float(np.asarray(grid.gate_speed_mult)[cell])}
             row.update(summarize_batches({k: v[j] for k, v in res.items()}, batches))
-            rows.append(row)
-    return rows
+            rows[int(cell)] = row
+    return [rows[c] for c in range(cells)]  # row-major, as speed_grid

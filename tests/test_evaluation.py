@@ -113,10 +113,12 @@ def test_sweep_compiles_once_for_the_whole_grid():
                                   num_episodes=64, chunk=4,  # 6 cells in 2 calls, the last one padded
                                   progress=lambda *a: ticks.append(a))
     assert len(traces) == 1
-    # progress in cells, with the success of the cells done so far (the padding not counted)
+    # progress in cells, with the success of the cells done so far (the padding not counted);
+    # chunks go column by column: the first holds drone x0.5 and x1.0 at both gate speeds
     rates = [r["success_rate"] for r in rows]
     assert [t[:2] for t in ticks] == [(4, 6), (6, 6)]
-    np.testing.assert_allclose([t[2] for t in ticks], [np.mean(rates[:4]), np.mean(rates)], rtol=1e-6)
+    first = [r["success_rate"] for r in rows if r["drone_speed_mult"] < 3.0]
+    np.testing.assert_allclose([t[2] for t in ticks], [np.mean(first), np.mean(rates)], rtol=1e-6)
     assert [(r["drone_speed_mult"], r["gate_speed_mult"]) for r in rows] == [
         (0.5, 1.0), (1.0, 1.0), (3.0, 1.0), (0.5, 4.0), (1.0, 4.0), (3.0, 4.0)]
     by = {(r["drone_speed_mult"], r["gate_speed_mult"]): r for r in rows}
