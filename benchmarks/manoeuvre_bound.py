@@ -1,0 +1,153 @@
+"""How well could any predictor do on the manoeuvre pattern? Reference errors
+beside the filters, on tune_imm.py's windows.
+
+    python benchmarks/manoeuvre_bound.py [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
+
+The windows are tune_imm.py's (a track of the manoeuvre pattern, the filter
+started from one measurement at a random point of it, and at every step j of
+an approach of L in [10, 30] steps the prediction L - j steps ahead compared
+with the true centre at step L). Beside no prediction, the scenario's cv
+filter and its IMM, two predictors that are handed what no filter has:
+
+- ``state``: the gate's whole state at step j (position, velocity,
+  acceleration and the steps left in its current segment), its future
+  segments drawn afresh ``--draws`` times with other seeds (the hash that
+  picks them is the one thing it does not know), the mean of those futures'
+  centres at step L. The conditional mean given the state: no predictor
+  that sees only measurements can be better on average.
+- ``state_no_timer``: the same with the steps left in the current segment
+  drawn too (from its stationary law, P(R = r) proportional to P(N >= r)
+  for segment lengths N uniform in ``manoeuvre_interval``): what knowing
+  the position, velocity and acceleration exactly is worth.
+
+The gap between the filters and these is what the filters cannot see from
+1 cm measurements of a motion whose acceleration changes every 4-15 steps.
+Saves benchmarks/results/manoeuvre_bound.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import dronegates_jax as dg  # noqa: E402
+from benchmarks import tune_imm  # noqa: E402
+from dronegates_jax import gates as gates_lib  # noqa: E402
+from dronegates_jax.env import filter_config  # noqa: E402
+
+MANOEUVRE = dg.PATTERNS.index("manoeuvre")
+
+
+def windows(params: dg.EnvParams, key: jax.Array, n: int):
+    """tune_imm.tracks' windows, keeping the gate's whole state at every step:
+    states (leaves (n, W, ...)), measurements z (n, W, 2), validity (n, W), L (n,)."""
+    probs = np.zeros(len(dg.PATTERNS), np.float32)
+    probs[MANOEUVRE] = 1.0
+    p = params.replace(pattern_probs=probs)
+    k_course, k_start, k_len, k_noise = jax.random.split(key, 4)
+    W = tune_imm.WINDOW
+
+    def one(k):
+        g = jax.tree.map(lambda a: a[0], gates_lib.sample(k, p))
+        return jax.lax.scan(lambda g, _: (gates_lib.step_one(g, p),) * 2, g, None, tune_imm.PRE + W)[1]
+
+    every = jax.vmap(one)(jax.random.split(k_course, n))
+    t0 = jax.random.randint(k_start, (n,), 0, tune_imm.PRE + 1)
+    idx = t0[:, None] + jnp.arange(W)[None]
+    states = jax.tree.map(lambda a: jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1),
+                          every)
+    u = jax.random.uniform(k_noise, (n, W, 3), minval=jnp.finfo(jnp.float32).tiny)
+    noise = jnp.sqrt(-2.0 * jnp.log(u[..., :1])) * jnp.concatenate(
+        [jnp.cos(2 * jnp.pi * u[..., 1:2]), jnp.sin(2 * jnp.pi * u[..., 1:2])], -1)
+    z = states.pos + params.meas_noise_std * noise
+    valid = (u[..., 2] >= params.meas_dropout).at[:, 0].set(True)
+    L = jax.random.randint(k_len, (n,), tune_imm.L_RANGE[0], tune_imm.L_RANGE[1] + 1)
+    return p, states, z, valid, L
+
+
+def remaining_law(params: dg.EnvParams) -> np.ndarray:
+    """P(R = r), r = 1..n_hi: steps left in a segment seen at a random time."""
+    lo, hi = (int(v) for v in np.asarray(params.manoeuvre_interval))
+    r = np.arange(1, hi + 1)
+    at_least = np.clip((hi - r + 1) / (hi - lo + 1), 0.0, 1.0)  # P(N >= r), N uniform in lo..hi
+    at_least[r <= lo] = 1.0
+    return at_least / at_least.sum()
+
+
+def conditional_mean_errors(p: dg.EnvParams, states, L, key, draws: int, timer_known: bool):
+    """Mean distance (n,) between the mean of ``draws`` futures from each
+    step's state and the true centre at step L."""
+    law = jnp.asarray(remaining_law(p))
+    W = tune_imm.WINDOW
+
+    def future(g, h, k):
+        k_seed, k_timer = jax.random.split(k)
+        g = g.replace(seed=jax.random.bits(k_seed, (), jnp.uint32))
+        if not timer_known:
+            g = g.replace(timer=(1 + jax.random.categorical(k_timer, jnp.log(law))).astype(jnp.int32))
+        return jax.lax.fori_loop(0, h, lambda _, x: gates_lib.step_one(x, p), g).pos
+
+    def one_window(w, Lw, k):
+        h = jnp.maximum(Lw - jnp.arange(W), 0)
+        keys = jax.random.split(k, (W, draws))
+        return jax.vmap(lambda g, hj, kj: jnp.mean(jax.vmap(lambda kk: future(g, hj, kk))(kj), 0))(w, h, keys)
+
+    pred = jax.jit(jax.vmap(one_window))(states, L, jax.random.split(key, L.shape[0]))
+    target = jnp.take_along_axis(states.pos, L[:, None, None], axis=1)[:, 0]
+    mask = jnp.arange(W)[None] < L[:, None]
+    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
+    return jnp.sum(err * mask, 1) / jnp.sum(mask, 1)
+
+
+def main(argv=None) -> None:
+    from benchmarks._common import machine, save_json
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="paper", choices=sorted(dg.SCENARIOS))
+    ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0])
+    ap.add_argument("--windows", type=int, default=512)
+    ap.add_argument("--draws", type=int, default=64, help="futures drawn per step for the conditional mean")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    base = dg.SCENARIOS[args.scenario]
+    rows, lines = [], ["| gates | none | cv | imm | state (no timer) | state | imm / cv | state (no timer) / cv | state / cv |",
+                       "|---|---|---|---|---|---|---|---|---|"]
+    for g in args.gate_mults:
+        params = base.replace(gate_speed_mult=g * float(base.gate_speed_mult))
+        key = jax.random.fold_in(jax.random.PRNGKey(11), int(10 * g))
+        p, states, z, valid, L = windows(params, key, args.windows)
+        truth = states.pos
+        err = {"none": tune_imm.window_errors(None, p, z, valid, truth, L)[0]}
+        for mode in ("cv", "imm"):
+            pm = p.replace(obs_mode=mode)
+            err[mode] = jax.jit(tune_imm.window_errors)(filter_config(pm), pm, z, valid, truth, L)[0]
+        k_bound = jax.random.fold_in(key, 1)
+        err["state_no_timer"] = conditional_mean_errors(p, states, L, k_bound, args.draws, timer_known=False)
+        err["state"] = conditional_mean_errors(p, states, L, k_bound, args.draws, timer_known=True)
+        m = {k: float(jnp.mean(v)) for k, v in err.items()}
+        row = {"gate_speed_mult": g, **{f"{k}_m": round(v, 4) for k, v in m.items()},
+               **{f"{k}_over_cv": round(v / m["cv"], 3) for k, v in m.items() if k != "cv"}}
+        rows.append(row)
+        lines.append(f"| x{g:g} | {m['none']:.3f} | {m['cv']:.3f} | {m['imm']:.3f} | {m['state_no_timer']:.3f} | "
+                     f"{m['state']:.3f} | {m['imm'] / m['cv']:.2f} | {m['state_no_timer'] / m['cv']:.2f} | "
+                     f"{m['state'] / m['cv']:.2f} |")
+        print(lines[-1], flush=True)
+    table = "\n".join(lines)
+    print("manoeuvre pattern, mean error at the crossing over the approach (m):\n" + table)
+    path = save_json("manoeuvre_bound", {
+        "benchmark": "manoeuvre_bound", "command": "python benchmarks/manoeuvre_bound.py " + " ".join(argv or sys.argv[1:]),
+        "machine": machine(), "scenario": args.scenario, "windows": args.windows, "draws": args.draws,
+        "rows": rows, "table": table, "seconds": round(time.perf_counter() - t0, 1)})
+    print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
