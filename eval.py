@@ -135,7 +135,7 @@ def main(argv=None) -> int:
     from dronegates_jax.run_folder import RunError, load_run
     from dronegates_jax.compilation import enable_compile_cache
 
-    enable_compile_cache(args.cache)
+    cache = enable_compile_cache(args.cache)
 
     runs, problem = [], None
     for d in run_dirs:
@@ -147,6 +147,7 @@ def main(argv=None) -> int:
     change = course_change(args)
     courses = [course(run, args.scenario, change) for run in runs]
     from dronegates_jax import evaluation, plots
+    from dronegates_jax.evaluator import make_sweep_program
     from dronegates_jax.checkpoints import Progress
     from dronegates_jax.io import write_json
 
@@ -154,13 +155,16 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     if args.sweep == "speed":
         bar = progress_printer("sweep" if not procs.several else f"sweep (process {procs.index})", unit="cells")
+        programs = sweep_programs(cache)
         per_run = []
         for i, run in enumerate(runs):
             def tick(done, total, success, i=i):
                 bar(Progress(i * total + done, len(runs) * total, time.perf_counter() - t0, {"success_rate": success}))
+            program = None if programs is None else make_sweep_program(
+                run.config["spec"], run.params, args.episodes, int(courses[i].max_steps), programs, courses[i])
             per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
                                                   args.episodes, progress=tick, devices=devices,
-                                                  across_processes=True))
+                                                  across_processes=True, program=program))
         bar.close()
         if not procs.writer:
             print(f"process {procs.index} of {procs.count}: computed its share of the {len(per_run[0])} cells "
@@ -202,6 +206,20 @@ def main(argv=None) -> int:
               f"on {describe(args.scenario, change)} ({time.perf_counter() - t0:.1f} s)")
         print(f"wrote {path}")
     return 0
+
+
+def sweep_programs(cache):
+    """Where the sweep's compiled program is kept between processes (inside the
+    compilation cache, as train() keeps its programs), or None: the cache is
+    off, or several processes share it (each would write its own)."""
+    import jax
+
+    from dronegates_jax.compilation import PROGRAM_DIR
+    from dronegates_jax.program_cache import ProgramCache
+
+    if cache is None or jax.process_count() > 1:
+        return None
+    return ProgramCache(cache / PROGRAM_DIR)
 
 
 def nominal(run):

@@ -176,14 +176,16 @@ def make_sweep_fn(policy: Policy, num_episodes: int, horizon: int):
     network too."""
     if isinstance(policy, jax.tree_util.Partial):
         return lambda grid, keys: _sweep_of_policy_arg(policy, grid, keys, num_episodes, horizon)
-    return jax.jit(lambda grid, keys: _sweep_cells(policy, grid, keys, num_episodes, horizon))
+    return jax.jit(lambda grid, keys: sweep_cells(policy, grid, keys, num_episodes, horizon))
 
 
-def _sweep_cells(policy: Policy, grid: EnvParams, keys: jax.Array, num_episodes: int, horizon: int):
+def sweep_cells(policy: Policy, grid: EnvParams, keys: jax.Array, num_episodes: int, horizon: int):
+    """Per-episode results (C, num_episodes) of ``rollout`` in each of C cells
+    (grid: EnvParams with a leading axis C, keys (C, 2)); not jitted."""
     return jax.vmap(lambda p, k: rollout(policy, p, k, num_episodes, horizon, pred_error=False))(grid, keys)
 
 
-_sweep_of_policy_arg = jax.jit(_sweep_cells, static_argnums=(3, 4))
+_sweep_of_policy_arg = jax.jit(sweep_cells, static_argnums=(3, 4))
 
 
 def _cell_sharding(devices):
@@ -206,7 +208,7 @@ better. The default 6 x 6 grid of 1,024 episodes, warm, in one process
 def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, gate_mults,
                 num_episodes: int = 1024, batches: int = 8, chunk: int | None = None,
                 progress: Callable[[int, int, float], None] | None = None, devices=None,
-                across_processes: bool = False) -> list[dict[str, float]]:
+                across_processes: bool = False, program: Callable | None = None) -> list[dict[str, float]]:
     """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
 
     The grid is vmapped over EnvParams, ``chunk`` cells per call (default:
@@ -226,7 +228,10 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     same as one process gives (each cell has its own key, and its chunk the
     same cells). ``progress(done, total, success)`` is called after each
     chunk: cells done of the grid's, and the mean success rate over the cells
-    this process has computed so far. Returns one row per cell with drone_speed_mult,
+    this process has computed so far. ``program(grid, keys)``, when given,
+    computes a chunk instead of ``make_sweep_fn(policy, ...)``: the same results
+    from a program compiled elsewhere (``evaluator.make_sweep_program``, which
+    a later process loads instead of tracing). Returns one row per cell with drone_speed_mult,
     gate_speed_mult and the metrics of ``summarize_batches``."""
     from dronegates_jax.distributed import gather_trees, processes
 
@@ -234,10 +239,10 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     grid = speed_grid(params, drone_mults, gate_mults)
     cells = len(drone_mults) * len(gate_mults)
     devices = jax.local_devices() if devices is None else devices
-    chunk = chunk or max(1, round(SWEEP_EPISODES_PER_CALL / num_episodes))
+    chunk = chunk or min(cells, max(1, round(SWEEP_EPISODES_PER_CALL / num_episodes)))
     chunk = -(-chunk // len(devices)) * len(devices)  # whole cells per device
     horizon = int(params.max_steps)
-    fn = make_sweep_fn(policy, num_episodes, horizon)
+    fn = program or make_sweep_fn(policy, num_episodes, horizon)
     keys = jax.random.split(key, cells)
     place = _cell_sharding(devices)
     padded = -(-cells // chunk) * chunk

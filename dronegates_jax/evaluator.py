@@ -1,7 +1,7 @@
 """The trainer's evaluator: a policy's parameters on fresh episodes through the
 core env, compiled once (through the program cache) and run in chunks of its
 batch. It gives the per-epoch probe (metrics.csv) and the final evaluation
-(summary.json). Results per episode are evaluation.rollout's; ``summarize``
+(summary.json); eval.py's speed sweep compiles its chunk program the same way. Results per episode are evaluation.rollout's; ``summarize``
 turns them into rates (fractions) and means.
 """
 
@@ -13,7 +13,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from dronegates_jax.evaluation import rollout, summarize
+from dronegates_jax.evaluation import rollout, summarize, sweep_cells
 from dronegates_jax.networks import make_apply_fn
 from dronegates_jax.params import EnvParams
 from dronegates_jax.program_cache import LazyProgram, ProgramCache
@@ -61,3 +61,25 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, progra
                        {"spec": spec_to_json(spec), "episodes": num_episodes, "horizon": horizon,
                         "env_params": env_params_to_json(env_params) if env_params is not None else None},
                        prefetch=True, compiler_options=compiler_options)
+
+
+def make_sweep_program(spec: dict[str, Any], params, num_episodes: int, horizon: int, programs: ProgramCache,
+                       env_params: EnvParams):
+    """(grid, keys) -> ``evaluation.sweep_cells`` of the policy ``params`` of
+    network ``spec`` for a chunk of cells (``sweep_speed``'s ``program``),
+    compiled at the first call through ``programs``, so that a later process
+    loads it instead of tracing and lowering it (2.4 s of a warm eval.py sweep
+    of 20 s); its file is told apart by the course ``env_params``. The same
+    program as ``make_sweep_fn`` of the run's policy: the parameters are an
+    argument of it."""
+    apply = make_apply_fn(spec)
+    fixed = jax.tree.map(lambda x: jax.numpy.asarray(np.asarray(x)), params)  # device arrays: one signature
+
+    @jax.jit
+    def run(params, grid, keys):
+        return sweep_cells(functools.partial(apply, params), grid, keys, num_episodes, horizon)
+
+    program = LazyProgram(programs, "sweep", run,
+                          {"spec": spec_to_json(spec), "episodes": num_episodes, "horizon": horizon,
+                           "env_params": env_params_to_json(env_params)}, prefetch=True)
+    return lambda grid, keys: program(fixed, grid, keys)

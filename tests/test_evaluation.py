@@ -15,8 +15,10 @@ import pytest
 
 import dronegates_jax as dg
 from dronegates_jax import evaluation
+from dronegates_jax.evaluator import make_sweep_program
 from dronegates_jax.io import write_json
 from dronegates_jax.networks import make_policy_fn
+from dronegates_jax.program_cache import ProgramCache
 from dronegates_jax.scripted import steer_to_prediction
 from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
 from dronegates_jax.training import TrainConfig
@@ -158,6 +160,20 @@ def test_policies_of_one_network_share_one_compile(loaded_run):
         alone = dg.evaluate(pol, cell, jax.random.split(key, 1)[0], 24)
         assert (row["success_rate"], row["mean_return"]) == (alone["success_rate"], alone["mean_return"])
     assert rows[0] != rows[1]
+
+
+def test_a_stored_sweep_program_gives_the_same_rows_and_loads_instead_of_compiling(loaded_run, tmp_path):
+    """eval.py's sweep compiles its chunk program through a ProgramCache: the
+    rows are the policy's own sweep's, and a second cache on the folder loads it."""
+    spec, params, key = loaded_run.config["spec"], loaded_run.env_params, jax.random.PRNGKey(4)
+    want = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0, 3.0], num_episodes=24)
+    for stored in (False, True):
+        programs = ProgramCache(tmp_path)
+        program = make_sweep_program(spec, loaded_run.params, 24, int(params.max_steps), programs, params)
+        rows = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0, 3.0], num_episodes=24,
+                                      program=program)
+        assert (programs.hits, programs.misses) == ((1, 0) if stored else (0, 1))
+        np.testing.assert_equal(rows, want)  # every figure exactly (NaN pred_error_m equal to NaN)
 
 
 # --- eval.py --------------------------------------------------------------------------
