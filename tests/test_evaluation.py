@@ -166,11 +166,12 @@ def test_a_stored_sweep_program_gives_the_same_rows_and_loads_instead_of_compili
     """eval.py's sweep compiles its chunk program through a ProgramCache: the
     rows are the policy's own sweep's, and a second cache on the folder loads it."""
     spec, params, key = loaded_run.config["spec"], loaded_run.env_params, jax.random.PRNGKey(4)
-    want = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0, 3.0], num_episodes=24)
+    # the grid and episodes of the test above: its sweep program serves this one's reference
+    want = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], num_episodes=24)
     for stored in (False, True):
         programs = ProgramCache(tmp_path)
         program = make_sweep_program(spec, loaded_run.params, 24, int(params.max_steps), programs, params)
-        rows = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0, 3.0], num_episodes=24,
+        rows = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], num_episodes=24,
                                       program=program)
         assert (programs.hits, programs.misses) == ((1, 0) if stored else (0, 1))
         np.testing.assert_equal(rows, want)  # every figure exactly (NaN pred_error_m equal to NaN)
