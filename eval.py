@@ -210,8 +210,8 @@ def main(argv=None) -> int:
 
 def sweep_programs(cache):
     """Where the sweep's compiled program is kept between processes (inside the
-    compilation cache, as train() keeps its programs), or None: the cache is
-    off, or several processes share it (each would write its own)."""
+    compilation cache, beside train()'s programs), or None: the cache is off,
+    or several processes share it (each would write its own)."""
     import jax
 
     from dronegates_jax.compilation import PROGRAM_DIR
@@ -219,7 +219,9 @@ def sweep_programs(cache):
 
     if cache is None or jax.process_count() > 1:
         return None
-    return ProgramCache(cache / PROGRAM_DIR)
+    # a folder of its own: storing a program prunes the folder's files of other
+    # builds (another --devices is another XLA_FLAGS), which must not be train()'s
+    return ProgramCache(cache / PROGRAM_DIR / "sweep")
 
 
 def nominal(run):

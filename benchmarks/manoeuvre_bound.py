@@ -13,12 +13,19 @@ filter and its IMM, two predictors that are handed what no filter has:
   acceleration and the steps left in its current segment), its future
   segments drawn afresh ``--draws`` times with other seeds (the hash that
   picks them is the one thing it does not know), the mean of those futures'
-  centres at step L. The conditional mean given the state: no predictor
-  that sees only measurements can be better on average.
+  centres at step L: the conditional mean given the state, which no
+  predictor from measurements beats in mean squared error. The score here is
+  the mean distance, whose best is the conditional (geometric) median, and
+  the mean of 64 draws has its own error: a reference, close to a floor,
+  not a proven one.
 - ``state_no_timer``: the same with the steps left in the current segment
   drawn too (from its stationary law, P(R = r) proportional to P(N >= r)
-  for segment lengths N uniform in ``manoeuvre_interval``): what knowing
-  the position, velocity and acceleration exactly is worth.
+  for segment lengths N uniform in ``manoeuvre_interval``), independently
+  of the velocity and acceleration (the segment's target, velocity +
+  acceleration x the steps left, must lie in the unit disc, which this
+  ignores): a predictor that knows the position, velocity and acceleration
+  exactly and uses them less well than it could, so a conservative figure
+  for what knowing them is worth.
 
 The gap between the filters and these is what the filters cannot see from
 1 cm measurements of a motion whose acceleration changes every 4-15 steps.

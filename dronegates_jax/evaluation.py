@@ -212,8 +212,9 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     """Figure 9: evaluation of ``policy`` at every drone x gate speed multiplier.
 
     The grid is vmapped over EnvParams, ``chunk`` cells per call (default:
-    ``SWEEP_EPISODES_PER_CALL`` episodes' worth, rounded up to a multiple of
-    the devices), every call the same shape, so the whole grid compiles once.
+    ``SWEEP_EPISODES_PER_CALL`` episodes' worth, at most half of each
+    process's share of the cells, rounded up to a multiple of the devices),
+    every call the same shape, so the whole grid compiles once.
     The cells are taken column by column (one drone multiplier, the gate
     multipliers in order): a call runs until its longest episode ends, and how
     long an episode lasts is mostly the drone's speed, so a chunk of like cells
@@ -239,7 +240,10 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     grid = speed_grid(params, drone_mults, gate_mults)
     cells = len(drone_mults) * len(gate_mults)
     devices = jax.local_devices() if devices is None else devices
-    chunk = chunk or min(cells, max(1, round(SWEEP_EPISODES_PER_CALL / num_episodes)))
+    share = processes() if across_processes else None
+    count, index = (share.count, share.index) if share else (1, 0)
+    # two calls or more for each process, so that the dealing below spreads the work
+    chunk = chunk or min(-(-cells // (2 * count)), max(1, round(SWEEP_EPISODES_PER_CALL / num_episodes)))
     chunk = -(-chunk // len(devices)) * len(devices)  # whole cells per device
     horizon = int(params.max_steps)
     fn = program or make_sweep_fn(policy, num_episodes, horizon)
@@ -250,8 +254,6 @@ def sweep_speed(policy: Policy, params: EnvParams, key: jax.Array, drone_mults, 
     order = np.argsort(np.arange(cells) % len(drone_mults), kind="stable")
     idx = order[np.minimum(np.arange(padded), cells - 1)]  # pad the last chunk by repeating a cell
     starts = list(range(0, padded, chunk))
-    share = processes() if across_processes else None
-    count, index = (share.count, share.index) if share else (1, 0)
     # every process runs as many chunks (a collective gathers them), the last ones repeated
     mine = range(index, -(-len(starts) // count) * count, count)
     results, successes = [], []

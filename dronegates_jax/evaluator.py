@@ -14,8 +14,8 @@ import jax
 import numpy as np
 
 from dronegates_jax.evaluation import rollout, summarize, sweep_cells
-from dronegates_jax.networks import make_apply_fn
-from dronegates_jax.params import EnvParams
+from dronegates_jax.networks import NETWORK_KEYS, make_apply_fn
+from dronegates_jax.params import EnvParams, is_static
 from dronegates_jax.program_cache import LazyProgram, ProgramCache
 from dronegates_jax.run_folder import env_params_to_json, spec_to_json
 
@@ -69,7 +69,8 @@ def make_sweep_program(spec: dict[str, Any], params, num_episodes: int, horizon:
     network ``spec`` for a chunk of cells (``sweep_speed``'s ``program``),
     compiled at the first call through ``programs``, so that a later process
     loads it instead of tracing and lowering it (2.4 s of a warm eval.py sweep
-    of 20 s); its file is told apart by the course ``env_params``. The same
+    of 20 s); runs of one network on courses of the same static fields
+    (``env_params``) share its file. The same
     program as ``make_sweep_fn`` of the run's policy: the parameters are an
     argument of it."""
     apply = make_apply_fn(spec)
@@ -79,7 +80,11 @@ def make_sweep_program(spec: dict[str, Any], params, num_episodes: int, horizon:
     def run(params, grid, keys):
         return sweep_cells(functools.partial(apply, params), grid, keys, num_episodes, horizon)
 
-    program = LazyProgram(programs, "sweep", run,
-                          {"spec": spec_to_json(spec), "episodes": num_episodes, "horizon": horizon,
-                           "env_params": env_params_to_json(env_params)}, prefetch=True)
+    # What the program bakes in: the network (one apply function per NETWORK_KEYS),
+    # the episodes, the horizon and the course's static fields; the course's
+    # numbers and the parameters are arguments (their shapes in the signature).
+    static = {k: v for k, v in env_params_to_json(env_params).items() if is_static(k)}
+    network = spec_to_json({k: spec.get(k) for k in NETWORK_KEYS})
+    program = LazyProgram(programs, "sweep", run, {"network": network, "episodes": num_episodes,
+                                                   "horizon": horizon, "static": static}, prefetch=True)
     return lambda grid, keys: program(fixed, grid, keys)
