@@ -15,7 +15,9 @@ box check, the same vmap + lax.scan, random actions drawn the same way). Each
 row's ``ratio_to_point_mass`` is its steps/s over the point mass's at that
 batch: the figure that survives this machine's hour-to-hour drift. The
 breakdown at the largest batch splits an imm step into gate motion, the IMM
-filter and the rest (observation, prediction search, reward, termination).
+filter and the rest (observation, prediction search, reward, termination),
+and XLA's cost analysis counts the flops of one env step, of the IMM's and of
+the point mass's, per env step.
 Saves benchmarks/results/bench_env.json.
 """
 
@@ -143,6 +145,38 @@ def breakdown(n: int, steps: int, repeats: int, whole: dict | None = None, refer
     return out
 
 
+def flops(n: int) -> dict:
+    """XLA's cost analysis of one step of n envs (flops and bytes its ops touch,
+    per env step): the whole env step (imm observation), the IMM filter's step
+    alone, and the point mass's update. With the measured times it gives the
+    arithmetic rate each runs at, and what a ratio to the point mass asks for."""
+    from dronegates_jax import env as core, imm
+
+    params = dg.EnvParams()
+    cfg = core.filter_config(params)
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    _, state = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(keys, params)
+    action = jnp.zeros((n, 3))
+    filt = state.filt
+    z = state.meas
+
+    def cost(fn, *args):
+        c = jax.jit(fn).lower(*args).compile().cost_analysis()
+        c = c[0] if isinstance(c, list) else c
+        return {"flops_per_env_step": round(c.get("flops", 0.0) / n, 1),
+                "bytes_per_env_step": round(c.get("bytes accessed", 0.0) / n, 1)}
+
+    vmax = params.v_max * params.drone_speed_mult
+    return {
+        "num_envs": n,
+        "env_step": cost(lambda k, s, a: jax.vmap(dg.step, in_axes=(0, 0, 0, None))(k, s, a, params)[:3],
+                         keys, state, action),
+        "imm_step": cost(lambda f, z: jax.vmap(imm.step, in_axes=(0, 0, None))(f, z, cfg), filt, z),
+        "point_mass_step": cost(lambda x, a: jnp.clip(x + params.dt * vmax * jnp.clip(a, -1.0, 1.0), 0.0,
+                                                      params.box_size), state.pos, action),
+    }
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", type=int, nargs="+", default=[1, 256, 1024, 8192])
@@ -171,9 +205,16 @@ def main(argv=None) -> None:
     print(f"breakdown at {parts['num_envs']} envs, ms per step: whole env step {parts['env_step_ms']}, "
           f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}, rest {parts['rest_ms']}; "
           f"point mass {parts['point_mass_step_ms']}", flush=True)
+    cost = flops(n_max)
+    env_rate = cost["env_step"]["flops_per_env_step"] * n_max / (parts["env_step_ms"] * 1e-3)
+    cost["env_step_gflops_per_s"] = round(env_rate / 1e9, 2)
+    print(f"XLA's cost analysis at {n_max} envs, per env step: env {cost['env_step']['flops_per_env_step']:.0f} flops "
+          f"(IMM {cost['imm_step']['flops_per_env_step']:.0f}), point mass "
+          f"{cost['point_mass_step']['flops_per_env_step']:.0f}; the env step runs at {env_rate / 1e9:.1f} GFLOP/s",
+          flush=True)
     path = save_json("bench_env", {"benchmark": "bench_env", "command": "python benchmarks/bench_env.py " + " ".join(argv or sys.argv[1:]),
                                    "machine": facts, "results": rows, "reference": list(reference.values()),
-                                   "breakdown": parts})
+                                   "breakdown": parts, "cost_analysis": cost})
     print(f"saved {path}")
 
 
