@@ -133,7 +133,7 @@ def main(argv=None) -> int:
     devices = jax.local_devices()[:args.devices]
 
     from dronegates_jax.run_folder import RunError, load_run
-    from dronegates_jax.compilation import enable_compile_cache
+    from dronegates_jax.compilation import PROGRAM_DIR, enable_compile_cache, program_cache
 
     cache = enable_compile_cache(args.cache)
 
@@ -155,13 +155,16 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     if args.sweep == "speed":
         bar = progress_printer("sweep" if not procs.several else f"sweep (process {procs.index})", unit="cells")
-        programs = sweep_programs(cache)
+        # a folder of its own: storing a program prunes its folder of other builds'
+        # files (another --devices is another XLA_FLAGS), which must not be train()'s
+        programs = program_cache(cache, f"{PROGRAM_DIR}/sweep")
         per_run = []
         for i, run in enumerate(runs):
             def tick(done, total, success, i=i):
                 bar(Progress(i * total + done, len(runs) * total, time.perf_counter() - t0, {"success_rate": success}))
-            program = None if programs is None else make_sweep_program(
-                run.config["spec"], run.params, args.episodes, int(courses[i].max_steps), programs, courses[i])
+            # no directory (cache off, several processes): the policy's own sweep, compiled once for every run
+            program = None if programs.directory is None else make_sweep_program(
+                run.config["spec"], run.policy, args.episodes, programs, courses[i])
             per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
                                                   args.episodes, progress=tick, devices=devices,
                                                   across_processes=True, program=program))
@@ -206,22 +209,6 @@ def main(argv=None) -> int:
               f"on {describe(args.scenario, change)} ({time.perf_counter() - t0:.1f} s)")
         print(f"wrote {path}")
     return 0
-
-
-def sweep_programs(cache):
-    """Where the sweep's compiled program is kept between processes (inside the
-    compilation cache, beside train()'s programs), or None: the cache is off,
-    or several processes share it (each would write its own)."""
-    import jax
-
-    from dronegates_jax.compilation import PROGRAM_DIR
-    from dronegates_jax.program_cache import ProgramCache
-
-    if cache is None or jax.process_count() > 1:
-        return None
-    # a folder of its own: storing a program prunes the folder's files of other
-    # builds (another --devices is another XLA_FLAGS), which must not be train()'s
-    return ProgramCache(cache / PROGRAM_DIR / "sweep")
 
 
 def nominal(run):

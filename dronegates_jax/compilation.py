@@ -79,13 +79,18 @@ class CompileSetup:
     timer: CompileTimer
 
 
-def compile_setup(path: str | Path | None = None) -> CompileSetup:
-    """Turns the caches on (``path`` as in enable_compile_cache) and starts the
-    compile timer. With several processes (jax.distributed) the program cache
-    keeps its programs in memory only: each process would store and prune its
-    own files in one directory (JAX's persistent cache, written by process 0
-    alone, still serves them)."""
-    cache = enable_compile_cache(path)
+def program_cache(cache: Path | None, folder: str = PROGRAM_DIR) -> ProgramCache:
+    """The program cache in ``<cache>/<folder>`` (``cache``: what
+    enable_compile_cache returned). In memory only (its directory None) when
+    the cache is off, or with several processes (jax.distributed): each process
+    would store and prune its own files in one directory (JAX's persistent
+    cache, written by process 0 alone, still serves them)."""
     on_disk = cache is not None and jax.process_count() == 1
-    return CompileSetup(cache=cache, programs=ProgramCache(cache / PROGRAM_DIR if on_disk else None),
-                        options=compiler_options(), timer=CompileTimer())
+    return ProgramCache(cache / folder if on_disk else None)
+
+
+def compile_setup(path: str | Path | None = None) -> CompileSetup:
+    """Turns the caches on (``path`` as in enable_compile_cache), the program
+    cache in its ``PROGRAM_DIR`` (``program_cache``), and starts the compile timer."""
+    cache = enable_compile_cache(path)
+    return CompileSetup(cache=cache, programs=program_cache(cache), options=compiler_options(), timer=CompileTimer())

@@ -1,8 +1,9 @@
 """The trainer's evaluator: a policy's parameters on fresh episodes through the
 core env, compiled once (through the program cache) and run in chunks of its
 batch. It gives the per-epoch probe (metrics.csv) and the final evaluation
-(summary.json); eval.py's speed sweep compiles its chunk program the same way. Results per episode are evaluation.rollout's; ``summarize``
-turns them into rates (fractions) and means.
+(summary.json); eval.py's speed sweep compiles its chunk program the same
+way. Results per episode are evaluation.rollout's; ``summarize`` turns them
+into rates (fractions) and means.
 """
 
 from __future__ import annotations
@@ -63,22 +64,21 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, progra
                        prefetch=True, compiler_options=compiler_options)
 
 
-def make_sweep_program(spec: dict[str, Any], params, num_episodes: int, horizon: int, programs: ProgramCache,
-                       env_params: EnvParams):
-    """(grid, keys) -> ``evaluation.sweep_cells`` of the policy ``params`` of
-    network ``spec`` for a chunk of cells (``sweep_speed``'s ``program``),
-    compiled at the first call through ``programs``, so that a later process
-    loads it instead of tracing and lowering it (2.4 s of a warm eval.py sweep
-    of 20 s); runs of one network on courses of the same static fields
-    (``env_params``) share its file. The same
-    program as ``make_sweep_fn`` of the run's policy: the parameters are an
-    argument of it."""
-    apply = make_apply_fn(spec)
-    fixed = jax.tree.map(lambda x: jax.numpy.asarray(np.asarray(x)), params)  # device arrays: one signature
+def make_sweep_program(spec: dict[str, Any], policy: jax.tree_util.Partial, num_episodes: int,
+                       programs: ProgramCache, env_params: EnvParams):
+    """(grid, keys) -> ``evaluation.sweep_cells`` of a run's ``policy``
+    (``make_policy_fn(spec, params)``) for a chunk of cells of course
+    ``env_params`` (``sweep_speed``'s ``program``), episodes of at most its
+    max_steps, compiled at the first call through ``programs``, so that a later
+    process loads it instead of tracing and lowering it (2.4 s of a warm
+    eval.py sweep of 20 s). The program ``make_sweep_fn(policy, ...)``
+    compiles: the parameters are an argument, so runs of one network on
+    courses of the same static fields share its file."""
+    horizon = int(env_params.max_steps)
 
     @jax.jit
-    def run(params, grid, keys):
-        return sweep_cells(functools.partial(apply, params), grid, keys, num_episodes, horizon)
+    def run(args, grid, keys):
+        return sweep_cells(jax.tree_util.Partial(policy.func, *args), grid, keys, num_episodes, horizon)
 
     # What the program bakes in: the network (one apply function per NETWORK_KEYS),
     # the episodes, the horizon and the course's static fields; the course's
@@ -87,4 +87,4 @@ def make_sweep_program(spec: dict[str, Any], params, num_episodes: int, horizon:
     network = spec_to_json({k: spec.get(k) for k in NETWORK_KEYS})
     program = LazyProgram(programs, "sweep", run, {"network": network, "episodes": num_episodes,
                                                    "horizon": horizon, "static": static}, prefetch=True)
-    return lambda grid, keys: program(fixed, grid, keys)
+    return lambda grid, keys: program(policy.args, grid, keys)

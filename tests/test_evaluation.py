@@ -170,7 +170,7 @@ def test_a_stored_sweep_program_gives_the_same_rows_and_loads_instead_of_compili
     want = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], num_episodes=24)
     for stored in (False, True):
         programs = ProgramCache(tmp_path)
-        program = make_sweep_program(spec, loaded_run.params, 24, int(params.max_steps), programs, params)
+        program = make_sweep_program(spec, loaded_run.policy, 24, programs, params)
         rows = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], num_episodes=24,
                                       program=program)
         assert (programs.hits, programs.misses) == ((1, 0) if stored else (0, 1))
