@@ -3,7 +3,7 @@ beside the filters, on tune_imm.py's windows.
 
     python benchmarks/manoeuvre_bound.py [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
 
-The windows are tune_imm.py's (a track of the manoeuvre pattern, the filter
+The windows are tune_imm.py's (``tune_imm.track_states``: a track of the manoeuvre pattern, the filter
 started from one measurement at a random point of it, and at every step j of
 an approach of L in [10, 30] steps the prediction L - j steps ahead compared
 with the true centre at step L). Beside no prediction, the scenario's cv
@@ -51,33 +51,6 @@ from dronegates_jax import gates as gates_lib  # noqa: E402
 from dronegates_jax.env import filter_config  # noqa: E402
 
 MANOEUVRE = dg.PATTERNS.index("manoeuvre")
-
-
-def windows(params: dg.EnvParams, key: jax.Array, n: int):
-    """tune_imm.tracks' windows, keeping the gate's whole state at every step:
-    states (leaves (n, W, ...)), measurements z (n, W, 2), validity (n, W), L (n,)."""
-    probs = np.zeros(len(dg.PATTERNS), np.float32)
-    probs[MANOEUVRE] = 1.0
-    p = params.replace(pattern_probs=probs)
-    k_course, k_start, k_len, k_noise = jax.random.split(key, 4)
-    W = tune_imm.WINDOW
-
-    def one(k):
-        g = jax.tree.map(lambda a: a[0], gates_lib.sample(k, p))
-        return jax.lax.scan(lambda g, _: (gates_lib.step_one(g, p),) * 2, g, None, tune_imm.PRE + W)[1]
-
-    every = jax.vmap(one)(jax.random.split(k_course, n))
-    t0 = jax.random.randint(k_start, (n,), 0, tune_imm.PRE + 1)
-    idx = t0[:, None] + jnp.arange(W)[None]
-    states = jax.tree.map(lambda a: jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1),
-                          every)
-    u = jax.random.uniform(k_noise, (n, W, 3), minval=jnp.finfo(jnp.float32).tiny)
-    noise = jnp.sqrt(-2.0 * jnp.log(u[..., :1])) * jnp.concatenate(
-        [jnp.cos(2 * jnp.pi * u[..., 1:2]), jnp.sin(2 * jnp.pi * u[..., 1:2])], -1)
-    z = states.pos + params.meas_noise_std * noise
-    valid = (u[..., 2] >= params.meas_dropout).at[:, 0].set(True)
-    L = jax.random.randint(k_len, (n,), tune_imm.L_RANGE[0], tune_imm.L_RANGE[1] + 1)
-    return p, states, z, valid, L
 
 
 def remaining_law(params: dg.EnvParams) -> np.ndarray:
@@ -130,15 +103,15 @@ def main(argv=None) -> None:
     for g in args.gate_mults:
         params = base.replace(gate_speed_mult=g * float(base.gate_speed_mult))
         key = jax.random.fold_in(jax.random.PRNGKey(11), int(10 * g))
-        p, states, z, valid, L = windows(params, key, args.windows)
+        states, z, valid, L = tune_imm.track_states(params, key, args.windows, MANOEUVRE)
         truth = states.pos
-        err = {"none": tune_imm.window_errors(None, p, z, valid, truth, L)[0]}
+        err = {"none": tune_imm.window_errors(None, params, z, valid, truth, L)[0]}
         for mode in ("cv", "imm"):
-            pm = p.replace(obs_mode=mode)
+            pm = params.replace(obs_mode=mode)
             err[mode] = jax.jit(tune_imm.window_errors)(filter_config(pm), pm, z, valid, truth, L)[0]
         k_bound = jax.random.fold_in(key, 1)
-        err["state_no_timer"] = conditional_mean_errors(p, states, L, k_bound, args.draws, timer_known=False)
-        err["state"] = conditional_mean_errors(p, states, L, k_bound, args.draws, timer_known=True)
+        err["state_no_timer"] = conditional_mean_errors(params, states, L, k_bound, args.draws, timer_known=False)
+        err["state"] = conditional_mean_errors(params, states, L, k_bound, args.draws, timer_known=True)
         m = {k: float(jnp.mean(v)) for k, v in err.items()}
         row = {"gate_speed_mult": g, **{f"{k}_m": round(v, 4) for k, v in m.items()},
                **{f"{k}_over_cv": round(v / m["cv"], 3) for k, v in m.items() if k != "cv"}}

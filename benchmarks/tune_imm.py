@@ -51,6 +51,13 @@ PRE, WINDOW, L_RANGE = 40, 31, (10, 30)
 def tracks(params: dg.EnvParams, key: jax.Array, n: int, pattern: int):
     """n windows of one pattern: measurements z (n, W, 2), their validity
     (n, W), the true centres (n, W, 2) and the crossing step L (n,)."""
+    states, z, valid, L = track_states(params, key, n, pattern)
+    return z, valid, states.pos, L
+
+
+def track_states(params: dg.EnvParams, key: jax.Array, n: int, pattern: int):
+    """``tracks`` with the gate's whole state at every step of each window
+    (GateState, leaves (n, W, ...)) in place of its centre."""
     probs = np.zeros(len(dg.PATTERNS), np.float32)
     probs[pattern] = 1.0
     p = params.replace(pattern_probs=probs)
@@ -61,21 +68,23 @@ def tracks(params: dg.EnvParams, key: jax.Array, n: int, pattern: int):
 
         def body(g, _):
             g = gates_lib.step_one(g, p)
-            return g, g.pos
+            return g, g
 
         return jax.lax.scan(body, g, None, PRE + WINDOW)[1]
 
-    truth_all = jax.vmap(one)(jax.random.split(k_course, n))        # (n, PRE + W, 2)
+    every = jax.vmap(one)(jax.random.split(k_course, n))  # leaves (n, PRE + W, ...)
     t0 = jax.random.randint(k_start, (n,), 0, PRE + 1)
     idx = t0[:, None] + jnp.arange(WINDOW)[None]
-    truth = jnp.take_along_axis(truth_all, idx[..., None], axis=1)  # (n, W, 2)
+    states = jax.tree.map(lambda a: jnp.take_along_axis(a, idx.reshape(idx.shape + (1,) * (a.ndim - 2)), axis=1),
+                          every)  # leaves (n, W, ...)
+    truth = states.pos
     u = jax.random.uniform(k_noise, (n, WINDOW, 3), minval=jnp.finfo(jnp.float32).tiny)
     noise = jnp.sqrt(-2.0 * jnp.log(u[..., :1])) * jnp.concatenate(
         [jnp.cos(2 * jnp.pi * u[..., 1:2]), jnp.sin(2 * jnp.pi * u[..., 1:2])], -1)
     z = truth + params.meas_noise_std * noise
     valid = (u[..., 2] >= params.meas_dropout).at[:, 0].set(True)   # a new gate is always seen
     L = jax.random.randint(k_len, (n,), L_RANGE[0], L_RANGE[1] + 1)
-    return z, valid, truth, L
+    return states, z, valid, L
 
 
 def window_errors(cfg: imm.IMMConfig | None, params: dg.EnvParams, z, valid, truth, L):
