@@ -86,6 +86,22 @@ def loaded_run(trained_run):
     return dg.load_run(trained_run[0])
 
 
+def make_run(folder: Path, hidden=None) -> Path:
+    """A valid, untrained run folder (what train.py writes, minus the training):
+    for the CLI checks that need a run but not a trained one."""
+    from dronegates_jax.io import write_json
+    from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
+    from dronegates_jax.training import TrainConfig
+
+    spec = TrainConfig().resolved()
+    folder.mkdir(parents=True, exist_ok=True)
+    write_json(folder / "config.json", {"train": {}, "spec": {**spec, "hidden": list(spec["hidden"])},
+                                        "env_params": env_params_to_json(dg.EnvParams())})
+    pspec = dict(spec, hidden=tuple(hidden)) if hidden else spec
+    (folder / "policy.msgpack").write_bytes(params_to_bytes(params_template(pspec)))
+    return folder
+
+
 def static_params(**kw) -> dg.EnvParams:
     """Static gates and a perfect sensor: every number in a case can be computed by hand."""
     base = dict(pattern_probs=(1.0, 0.0, 0.0, 0.0, 0.0), meas_noise_std=0.0)

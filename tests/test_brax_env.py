@@ -47,6 +47,7 @@ def test_every_episode_gets_a_fresh_course(crash_runs):
     assert not np.allclose(starts[0][1][0], starts[0][1][1])
 
 
+@pytest.mark.slow  # Brax's own wrapper, the contrast
 def test_brax_stock_wrapper_would_replay_the_first_course():
     # The contrast that motivates our wrapper: Brax's AutoResetWrapper restores
     # the first state, so env 0's second episode has the same course.
@@ -82,6 +83,7 @@ def test_episode_length_must_match_the_core_time_limit():
         wrap_for_training(DroneGatesEnv(dg.EnvParams()), episode_length=100)
 
 
+@pytest.mark.slow  # flies whole episodes
 def test_scripted_controller_succeeds_through_the_wrapper():
     from dronegates_jax.scripted import steer_to_prediction
 

@@ -336,6 +336,7 @@ def test_vmap_equals_python_loop():
             tree_allclose(jax.tree.map(lambda a: np.asarray(a)[i], s_b), s_i, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.slow  # every op of a step compiled on its own (~670 compiles)
 def test_jit_equals_eager():
     p = dg.EnvParams()
     obs_e, s_e = dg.reset(jax.random.PRNGKey(8), p)

@@ -16,14 +16,12 @@ import pytest
 import dronegates_jax as dg
 from dronegates_jax import evaluation
 from dronegates_jax.evaluator import make_sweep_program
-from dronegates_jax.io import write_json
 from dronegates_jax.networks import make_policy_fn
 from dronegates_jax.program_cache import ProgramCache
 from dronegates_jax.scripted import steer_to_prediction
-from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
-from dronegates_jax.training import TrainConfig
+from dronegates_jax.run_folder import params_template
 
-from conftest import load_cli, one_error_line, static_params
+from conftest import load_cli, make_run, one_error_line, static_params
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -90,6 +88,7 @@ def test_summarize_batches_spreads_by_hand():
     assert evaluation.summarize_batches(results, 50)["batches"] == 9  # at most one episode a batch
 
 
+@pytest.mark.slow  # flies whole episodes
 def test_scripted_controller_to_the_gates_succeeds():
     params = dg.EnvParams()
     out = dg.evaluate(lambda o: steer_to_prediction(o, params), params, jax.random.PRNGKey(1), 256)
@@ -102,6 +101,7 @@ def test_scripted_controller_to_the_gates_succeeds():
     assert set(out) >= {"reward_per_action_std", "mean_return", "feasible_rate", "ended_missed_gate"}
 
 
+@pytest.mark.slow  # a sweep of six cells
 def test_sweep_compiles_once_for_the_whole_grid():
     params = dg.EnvParams()
     traces = []
@@ -132,6 +132,7 @@ def test_sweep_compiles_once_for_the_whole_grid():
     assert alone["success_rate"] == by[(3.0, 4.0)]["success_rate"]
 
 
+@pytest.mark.slow  # uses the shared trained run
 def test_policies_of_one_network_share_one_compile(loaded_run):
     """A run's policy is a pytree of its parameters (make_policy_fn): evaluating or sweeping
     another run of the same network reuses the compiled rollout, and gives what
@@ -162,6 +163,7 @@ def test_policies_of_one_network_share_one_compile(loaded_run):
     assert rows[0] != rows[1]
 
 
+@pytest.mark.slow  # uses the shared trained run
 def test_a_stored_sweep_program_gives_the_same_rows_and_loads_instead_of_compiling(loaded_run, tmp_path):
     """eval.py's sweep compiles its chunk program through a ProgramCache: the
     rows are the policy's own sweep's, and a second cache on the folder loads it."""
@@ -178,17 +180,6 @@ def test_a_stored_sweep_program_gives_the_same_rows_and_loads_instead_of_compili
 
 
 # --- eval.py --------------------------------------------------------------------------
-
-
-def make_run(folder: Path, hidden=None) -> Path:
-    """A valid, untrained run folder (what train.py writes, minus the training)."""
-    spec = TrainConfig().resolved()
-    folder.mkdir(parents=True, exist_ok=True)
-    write_json(folder / "config.json", {"train": {}, "spec": {**spec, "hidden": list(spec["hidden"])},
-                                        "env_params": env_params_to_json(dg.EnvParams())})
-    pspec = dict(spec, hidden=tuple(hidden)) if hidden else spec
-    (folder / "policy.msgpack").write_bytes(params_to_bytes(params_template(pspec)))
-    return folder
 
 
 def eval_cli(*args, cwd=ROOT):
@@ -224,6 +215,7 @@ def test_eval_cli_sweep_writes_csv_json_png(tmp_path, eval_main):
     assert (run / "sweep_speed.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow  # a whole eval.py run
 def test_eval_cli_default_is_the_newest_run(tmp_path, eval_main):
     runs = tmp_path / "runs"
     make_run(runs / "old")
@@ -234,6 +226,7 @@ def test_eval_cli_default_is_the_newest_run(tmp_path, eval_main):
     assert not (runs / "old" / "eval.json").exists()
 
 
+@pytest.mark.slow  # uses the shared trained run
 def test_eval_cli_across_runs(tmp_path, eval_main, trained_run):
     """--run a b c: each run evaluated on the same episodes, then the mean and
     the std across runs (not over episode batches)."""
@@ -377,6 +370,7 @@ def test_eval_cli_bad_flags(tmp_path, args, needle, capsys, eval_main):
     assert needle in line, line
 
 
+@pytest.mark.slow  # eval.py in fresh processes
 def test_eval_cli_errors_from_outside(tmp_path):
     """From a fresh process: exit 2, one line, no traceback (an unwritable --out, a corrupt run)."""
     run = make_run(tmp_path / "r")

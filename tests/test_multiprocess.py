@@ -6,8 +6,8 @@ first checkpoint: the survivor must end with one line, in seconds, and the
 folder keeps loading and flying. The 2-process sweep must equal the 1-process
 sweep cell for cell; two processes with one device each must train as one
 process with two devices (given its keys), bit for bit; bad input fails with
-one line and exit status 2. The runs that train or sweep are behind -m slow
-(about 80 s together); the bad-input checks, each a second or two, are not."""
+one line and exit status 2. Every check here starts JAX in fresh processes,
+so the whole module is behind -m slow."""
 
 import json
 import os
@@ -30,6 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 EPOCH_STEPS = 1600  # 5 training steps of 64 envs x 5 steps x 1 batch of the fast preset
 SMALL = ["--num-envs", "64", "--timesteps", str(4 * EPOCH_STEPS), "--epochs", "4", "--episodes", "64"]
 PROGRESS = ("train [", "sweep [", "sweep (process")  # the progress bar's lines
+
+pytestmark = pytest.mark.slow  # JAX in fresh processes
 
 
 # The PPO loop on test_ppo_loop's point mass: one process with two (forced)
@@ -161,7 +163,6 @@ def run(work, cache):
     return {"out": out, "logs": work, "trained": trained, "survivor_rc": survivor, "ended_after": ended_after}
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_two_processes_write_one_run_folder(run):
     out, logs, trained = run["out"], run["logs"], run["trained"]
     summary, config = trained["summary"], json.loads((out / "config.json").read_text())
@@ -177,7 +178,6 @@ def test_two_processes_write_one_run_folder(run):
         assert not lines(logs / f"train{i}.err"), (logs / f"train{i}.err").read_text()
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_resumed_with_two_processes_then_a_killed_peer_ends_the_survivor_with_one_line(run):
     out, trained = run["out"], run["trained"]
     assert run["survivor_rc"] == 2
@@ -192,7 +192,6 @@ def test_resumed_with_two_processes_then_a_killed_peer_ends_the_survivor_with_on
                                         "seed": 0, "optimizer_state": "restored"}]
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_the_run_folder_loads_and_flies(run):
     loaded = dg.load_run(run["out"])
     assert loaded.config["train"]["processes"] == 2
@@ -200,7 +199,6 @@ def test_the_run_folder_loads_and_flies(run):
     assert result["episodes"] == 128 and result["success_rate"] > 0.3, result
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_resume_refuses_another_process_count(run, tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run["out"]), "--timesteps", "64"],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
@@ -209,7 +207,6 @@ def test_resume_refuses_another_process_count(run, tmp_path):
     assert "trained as 2 process(es) and resumes only as 2 (--num-processes 2), not 1" in errors[0]
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_sweep_over_two_processes_equals_one(run, work, cache):
     grid = ["--sweep", "speed", "--drone-mults", "1", "2", "--gate-mults", "1", "2", "3", "--episodes", "16",
             "--run", str(run["out"])]
@@ -226,7 +223,6 @@ def test_sweep_over_two_processes_equals_one(run, work, cache):
     assert "process 1 of 2: computed its share of the 6 cells" in (work / "sw1.out").read_text()
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_a_killed_coordinator_ends_the_other_process_with_one_line(work, cache):
     """Process 0 runs JAX's coordinator: without it JAX's runtime aborts the
     others itself (exit 134); the relay writes that as one line."""
@@ -245,7 +241,6 @@ def test_a_killed_coordinator_ends_the_other_process_with_one_line(work, cache):
     assert line.startswith("error: process 1: JAX's distributed runtime ended this process"), line
 
 
-@pytest.mark.slow  # two processes that train or sweep
 def test_two_processes_average_the_gradients_as_one_process_with_two_devices(work):
     """Brax's multi-device PPO (pmap, pmean of the gradients, psum of the
     normaliser) on one process with two devices, against two processes with

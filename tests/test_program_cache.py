@@ -267,6 +267,7 @@ SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # JAX in fresh processes
 @pytest.mark.parametrize("devices", [1, 2])
 def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, devices):
     """The failures this guards against: an executable JAX fetched from its
@@ -300,6 +301,7 @@ LAPACK_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # JAX in a fresh process
 def test_a_loaded_program_that_calls_lapack_runs_in_a_fresh_process(tmp_path):
     """jaxlib fills its LAPACK function table when it lowers a LAPACK call, not
     when it loads an executable making one: the paper preset's stored

@@ -20,7 +20,7 @@ from dronegates_jax.training import (PROBE_EPISODES, ConfigError, TrainConfig, e
                                      train)
 from dronegates_jax.evaluation import summarize
 
-from conftest import CACHE, SMALL, XLA_DEFAULTS, jit_reset_batch, load_cli, one_error_line
+from conftest import CACHE, SMALL, XLA_DEFAULTS, jit_reset_batch, load_cli, make_run, one_error_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,6 +31,7 @@ def trained(trained_run):
     return trained_run
 
 
+@pytest.mark.slow  # trains the shared run
 def test_reduced_run_learns(trained):
     out, result = trained
     s = result.summary
@@ -47,6 +48,7 @@ def test_reduced_run_learns(trained):
     assert s["env_steps"] >= SMALL["timesteps"] and not s["interrupted"]
 
 
+@pytest.mark.slow  # trains the shared run
 def test_the_trained_policy_flies_the_course_in_a_plain_loop(trained):
     """The reduced default training checked from outside the trainer and
     evaluation.py: load_run's policy through the core reset/step in a Python
@@ -75,6 +77,7 @@ def test_the_trained_policy_flies_the_course_in_a_plain_loop(trained):
     assert abs(success.mean() - result.summary["success_rate"]) < 0.08
 
 
+@pytest.mark.slow  # trains the shared run
 def test_run_folder_contents(trained):
     out, result = trained
     for name in ["config.json", "policy.msgpack", "trainer_state.msgpack", "metrics.csv", "summary.json",
@@ -92,6 +95,7 @@ def test_run_folder_contents(trained):
     assert not any(p.suffix == ".pkl" for p in out.rglob("*"))
 
 
+@pytest.mark.slow  # trains the shared run
 def test_load_run_reproduces_the_trained_policy_exactly(trained):
     out, result = trained
     run = load_run(out)
@@ -113,6 +117,7 @@ def test_load_run_reproduces_the_trained_policy_exactly(trained):
     assert again["episodes"] == result.summary["episodes"] == SMALL["eval_episodes"]
 
 
+@pytest.mark.slow  # compiles at XLA's defaults
 def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     """train() compiles the programs that step the envs with CPU_COMPILER_OPTIONS
     (cheaper compiles). The initialisation must compute what XLA's defaults
@@ -147,6 +152,7 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     assert all(bits(u) == bits(v) for u, v in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True))
 
 
+@pytest.mark.slow  # trains the shared run
 def test_snapshots_load_in_order(trained):
     out, _ = trained
     snaps = load_run(out).snapshots()
@@ -173,6 +179,7 @@ def interrupted(tmp_path_factory, trained):
     return out, calls
 
 
+@pytest.mark.slow  # trains
 def test_interrupted_run_leaves_a_loadable_checkpoint(interrupted):
     out, calls = interrupted
     summary = json.loads((out / "summary.json").read_text())
@@ -181,6 +188,7 @@ def test_interrupted_run_leaves_a_loadable_checkpoint(interrupted):
     assert run.policy(jnp.zeros(dg.OBS_SIZE)).shape == (3,)
 
 
+@pytest.mark.slow  # trains
 def test_resume_finishes_the_run_an_uninterrupted_one_would_have(trained, interrupted, tmp_path):
     import shutil
 
@@ -205,6 +213,7 @@ def test_resume_finishes_the_run_an_uninterrupted_one_would_have(trained, interr
     assert cont[0]["from_env_steps"] == point.env_steps and cont[0]["optimizer_state"] == "restored"
 
 
+@pytest.mark.slow  # trains
 def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
     """A run folder without trainer_state.msgpack (an older version's) resumes
     from policy.msgpack: parameters and normaliser, fresh optimiser and envs."""
@@ -235,6 +244,7 @@ def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
     assert again.trainer_state is not None and again.env_steps == s["env_steps"] and len(again.rows) == len(rows)
 
 
+@pytest.mark.slow  # trains the shared run
 def test_a_trainer_state_that_does_not_fit_leaves_the_run_as_it_was(trained, tmp_path):
     import shutil
 
@@ -312,6 +322,7 @@ def test_train_cli_refuses_a_key_the_preset_and_envparams_both_claim(tmp_path, c
     assert "both an EnvParams field and a setting of the fast preset; write env.max_steps=VALUE" in line
 
 
+@pytest.mark.slow  # a whole train.py run
 def test_train_cli_set_and_scenario_reach_the_run(tmp_path, monkeypatch):
     """A small run with --scenario, an env --set, preset --sets and a speed flag:
     config.json records them, the env it trained on has them (in the
@@ -344,6 +355,7 @@ def test_train_cli_set_and_scenario_reach_the_run(tmp_path, monkeypatch):
     assert again.scenario == "intercept" and dg.course.differences(point.env_params, expect) == {}
 
 
+@pytest.mark.slow  # a whole eval.py run of the shared run
 def test_eval_cli_set_and_scenario_change_the_recorded_course(trained, tmp_path, monkeypatch):
     out, result = trained
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
@@ -369,15 +381,16 @@ def test_eval_cli_set_and_scenario_change_the_recorded_course(trained, tmp_path,
     (["--sweep", "speed", "--set", "gate_speed_mult=2"], "--sweep speed sets gate_speed_mult in every cell"),
     (["--figures", "--scenario", "intercept"], "--figures draws the run's own course"),
 ])
-def test_eval_cli_bad_sets_exit_2_with_one_line(args, needle, trained, tmp_path, capsys, monkeypatch):
+def test_eval_cli_bad_sets_exit_2_with_one_line(args, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
-    line = one_error_line(capsys, lambda: load_cli("eval").main(["--run", str(trained[0]), "--out", str(tmp_path),
+    run = make_run(tmp_path / "run")
+    line = one_error_line(capsys, lambda: load_cli("eval").main(["--run", str(run), "--out", str(tmp_path),
                                                                  *args]))
     assert needle in line, line
 
 
-def test_eval_cli_unknown_scenario_from_outside(trained, tmp_path):
-    res = run_cli("--run", str(trained[0]), "--out", str(tmp_path), "--scenario", "moon", script="eval.py")
+def test_eval_cli_unknown_scenario_from_outside(tmp_path):
+    res = run_cli("--run", str(make_run(tmp_path / "run")), "--out", str(tmp_path), "--scenario", "moon", script="eval.py")
     lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
     assert res.returncode == 2 and len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
     assert lines[0].startswith("error: --scenario 'moon' is unknown; use one of ")
@@ -412,6 +425,7 @@ def test_train_cli_bad_flag_from_outside(tmp_path):
     assert "Traceback" not in res.stderr
 
 
+@pytest.mark.slow  # trains
 def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_path):
     """Also through the program cache: the shared run compiled and stored its
     five programs (init, reset, collect, learn, evaluator) in the session's
@@ -431,6 +445,7 @@ def test_same_seed_and_flags_give_identical_parameters_and_metrics(trained, tmp_
     assert sorted(p.name for p in (CACHE / "programs").glob("*.bin")) == stored  # nothing new stored
 
 
+@pytest.mark.slow  # needs the shared run's folder
 def test_train_cli_resume_errors(tmp_path, trained, capsys, monkeypatch):
     out, _ = trained
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
