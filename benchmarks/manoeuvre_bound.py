@@ -2,6 +2,7 @@
 beside the filters, on tune_imm.py's windows.
 
     python benchmarks/manoeuvre_bound.py [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
+                                         [--particles 4096]
 
 The windows are tune_imm.py's (``tune_imm.track_states``: a track of the manoeuvre pattern, the filter
 started from one measurement at a random point of it, and at every step j of
@@ -26,6 +27,23 @@ filter and its IMM, two predictors that are handed what no filter has:
   ignores): a predictor that knows the position, velocity and acceleration
   exactly and uses them less well than it could, so a conservative figure
   for what knowing them is worth.
+
+And one that has only the measurements, as the filters do, but knows the
+pattern and its exact law:
+
+- ``particle``: a bootstrap particle filter with the pattern's own dynamics
+  (``gates.step_one``) and prior (the state at a random step of a track of
+  that pattern, as the windows are drawn, its position replaced by a draw
+  around the first measurement), ``--particles`` of them, resampled
+  (systematically) when the effective sample size falls under half. Between
+  switches the motion is deterministic, so copies of a particle would stay
+  copies: each copy gets a fresh seed for its future switches (exact: they
+  are independent of the past given the state) and its velocity and
+  acceleration are roughened (``--jitter``, in units of the gate speed; a
+  regularised particle filter, an approximation). The prediction is the
+  weighted mean of the particles rolled on to step L. Not a filter the env
+  could run (thousands of gate rollouts per step and gate), a measure of
+  what the measurements allow a filter that knows the pattern.
 
 The gap between the filters and these is what the filters cannot see from
 1 cm measurements of a motion whose acceleration changes every 4-15 steps.
@@ -87,6 +105,60 @@ def conditional_mean_errors(p: dg.EnvParams, states, L, key, draws: int, timer_k
     return jnp.sum(err * mask, 1) / jnp.sum(mask, 1)
 
 
+def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, jitter: tuple[float, float]):
+    """Mean distance (n,) between the particle filter's prediction at each step
+    j < L of a window and the true centre at step L (module docstring)."""
+    N, W = particles, tune_imm.WINDOW
+    probs = np.zeros(len(dg.PATTERNS), np.float32)
+    probs[MANOEUVRE] = 1.0
+    pp = p.replace(pattern_probs=probs)
+    lo, hi = gates_lib.bounds(p)
+    sigma = jnp.maximum(p.meas_noise_std, 1e-3)
+    step = jax.vmap(lambda g: gates_lib.step_one(g, pp))
+
+    def prior_one(k):  # the state at a random step in [0, PRE] of a fresh track, as track_states starts its windows
+        k_course, k_start, k_seed = jax.random.split(k, 3)
+        g = jax.tree.map(lambda a: a[0], gates_lib.sample(k_course, pp))
+        g = jax.lax.fori_loop(0, jax.random.randint(k_start, (), 0, tune_imm.PRE + 1),
+                              lambda _, x: gates_lib.step_one(x, pp), g)
+        return g.replace(seed=jax.random.bits(k_seed, (), jnp.uint32))
+
+    def window(k, zs, vs, Lw):
+        k_prior, k_pos, k_steps = jax.random.split(k, 3)
+        parts = jax.vmap(prior_one)(jax.random.split(k_prior, N))
+        parts = parts.replace(pos=jnp.clip(zs[0] + sigma * jax.random.normal(k_pos, (N, 2)), lo, hi))
+
+        def body(carry, x):
+            parts, logw = carry
+            zj, vj, j, kj = x
+            k_u, k_seed, k_unit, k_acc = jax.random.split(kj, 4)
+            parts = jax.lax.cond(j == 0, lambda: parts, lambda: step(parts))
+            logw = jnp.where(vj, logw - 0.5 * jnp.sum((parts.pos - zj) ** 2, -1) / sigma**2, logw)
+            logw = logw - jax.nn.logsumexp(logw)
+            w = jnp.exp(logw)
+
+            def resample():
+                idx = jnp.searchsorted(jnp.cumsum(w), (jax.random.uniform(k_u) + jnp.arange(N)) / N)
+                new = jax.tree.map(lambda a: a[jnp.clip(idx, 0, N - 1)], parts)
+                new = new.replace(seed=jax.random.bits(k_seed, (N,), jnp.uint32),
+                                  unit=new.unit + jitter[0] * jax.random.normal(k_unit, (N, 2)),
+                                  accel=new.accel + jitter[1] * jax.random.normal(k_acc, (N, 2)))
+                return new, jnp.full(N, -jnp.log(N))
+
+            parts, logw = jax.lax.cond(1.0 / jnp.sum(w * w) < N / 2, resample, lambda: (parts, logw))
+            ahead = jax.lax.fori_loop(0, jnp.maximum(Lw - j, 0), lambda _, x: step(x), parts)
+            return (parts, logw), jnp.sum(jnp.exp(logw)[:, None] * ahead.pos, 0)
+
+        xs = (zs, vs, jnp.arange(W), jax.random.split(k_steps, W))
+        return jax.lax.scan(body, (parts, jnp.full(N, -jnp.log(N))), xs)[1]
+
+    pred = jax.jit(jax.vmap(window))(jax.random.split(key, L.shape[0]), z, valid, L)
+    target = jnp.take_along_axis(truth, L[:, None, None], axis=1)[:, 0]
+    mask = jnp.arange(W)[None] < L[:, None]
+    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
+    return jnp.sum(err * mask, 1) / jnp.sum(mask, 1)
+
+
 def main(argv=None) -> None:
     from benchmarks._common import machine, save_json
 
@@ -95,11 +167,14 @@ def main(argv=None) -> None:
     ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0])
     ap.add_argument("--windows", type=int, default=512)
     ap.add_argument("--draws", type=int, default=64, help="futures drawn per step for the conditional mean")
+    ap.add_argument("--particles", type=int, default=4096, help="the particle filter's particles (0: leave it out)")
+    ap.add_argument("--jitter", type=float, nargs=2, default=[0.06, 0.006], metavar=("VEL", "ACC"),
+                    help="std of the roughening of a resampled particle's velocity and acceleration (units of s)")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     base = dg.SCENARIOS[args.scenario]
-    rows, lines = [], ["| gates | none | cv | imm | state (no timer) | state | imm / cv | state (no timer) / cv | state / cv |",
-                       "|---|---|---|---|---|---|---|---|---|"]
+    rows, lines = [], ["| gates | none | cv | imm | particle | state (no timer) | state | imm / cv | particle / cv | "
+                       "state (no timer) / cv | state / cv |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in args.gate_mults:
         params = base.replace(gate_speed_mult=g * float(base.gate_speed_mult))
         key = jax.random.fold_in(jax.random.PRNGKey(11), int(10 * g))
@@ -112,19 +187,24 @@ def main(argv=None) -> None:
         k_bound = jax.random.fold_in(key, 1)
         err["state_no_timer"] = conditional_mean_errors(params, states, L, k_bound, args.draws, timer_known=False)
         err["state"] = conditional_mean_errors(params, states, L, k_bound, args.draws, timer_known=True)
+        if args.particles:
+            err["particle"] = particle_errors(params, z, valid, truth, L, jax.random.fold_in(key, 2), args.particles,
+                                              tuple(args.jitter))
         m = {k: float(jnp.mean(v)) for k, v in err.items()}
         row = {"gate_speed_mult": g, **{f"{k}_m": round(v, 4) for k, v in m.items()},
                **{f"{k}_over_cv": round(v / m["cv"], 3) for k, v in m.items() if k != "cv"}}
         rows.append(row)
-        lines.append(f"| x{g:g} | {m['none']:.3f} | {m['cv']:.3f} | {m['imm']:.3f} | {m['state_no_timer']:.3f} | "
-                     f"{m['state']:.3f} | {m['imm'] / m['cv']:.2f} | {m['state_no_timer'] / m['cv']:.2f} | "
-                     f"{m['state'] / m['cv']:.2f} |")
+        pf = m.get("particle", float("nan"))
+        lines.append(f"| x{g:g} | {m['none']:.3f} | {m['cv']:.3f} | {m['imm']:.3f} | {pf:.3f} | "
+                     f"{m['state_no_timer']:.3f} | {m['state']:.3f} | {m['imm'] / m['cv']:.2f} | {pf / m['cv']:.2f} | "
+                     f"{m['state_no_timer'] / m['cv']:.2f} | {m['state'] / m['cv']:.2f} |")
         print(lines[-1], flush=True)
     table = "\n".join(lines)
     print("manoeuvre pattern, mean error at the crossing over the approach (m):\n" + table)
     path = save_json("manoeuvre_bound", {
         "benchmark": "manoeuvre_bound", "command": "python benchmarks/manoeuvre_bound.py " + " ".join(argv or sys.argv[1:]),
         "machine": machine(), "scenario": args.scenario, "windows": args.windows, "draws": args.draws,
+        "particles": args.particles, "jitter": args.jitter,
         "rows": rows, "table": table, "seconds": round(time.perf_counter() - t0, 1)})
     print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")
 
