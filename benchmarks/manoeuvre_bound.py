@@ -2,7 +2,7 @@
 beside the filters, on tune_imm.py's windows.
 
     python benchmarks/manoeuvre_bound.py [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
-                                         [--particles 4096]
+                                         [--particles 4096] [--jitter 0.06 0.006] [--seed 11] [--out NAME]
 
 The windows are tune_imm.py's (``tune_imm.track_states``: a track of the manoeuvre pattern, the filter
 started from one measurement at a random point of it, and at every step j of
@@ -34,7 +34,8 @@ pattern and its exact law:
 - ``particle``: a bootstrap particle filter with the pattern's own dynamics
   (``gates.step_one``) and prior (the state at a random step of a track of
   that pattern, as the windows are drawn, its position replaced by a draw
-  around the first measurement), ``--particles`` of them, resampled
+  around the first measurement, which is therefore not weighed again),
+  ``--particles`` of them, resampled
   (systematically) when the effective sample size falls under half. Between
   switches the motion is deterministic, so copies of a particle would stay
   copies: each copy gets a fresh seed for its future switches (exact: they
@@ -42,8 +43,9 @@ pattern and its exact law:
   acceleration are roughened (``--jitter``, in units of the gate speed; a
   regularised particle filter, an approximation). The prediction is the
   weighted mean of the particles rolled on to step L. Not a filter the env
-  could run (thousands of gate rollouts per step and gate), a measure of
-  what the measurements allow a filter that knows the pattern.
+  could run (thousands of gate rollouts per step and gate), and not a floor
+  either (it is approximate and its roughening was chosen by trying): a
+  figure that a filter knowing the pattern reaches from the measurements.
 
 The gap between the filters and these is what the filters cannot see from
 1 cm measurements of a motion whose acceleration changes every 4-15 steps.
@@ -116,10 +118,10 @@ def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, ji
     sigma = jnp.maximum(p.meas_noise_std, 1e-3)
     step = jax.vmap(lambda g: gates_lib.step_one(g, pp))
 
-    def prior_one(k):  # the state at a random step in [0, PRE] of a fresh track, as track_states starts its windows
+    def prior_one(k):  # the state after 1..PRE+1 steps of a fresh track, where track_states starts its windows
         k_course, k_start, k_seed = jax.random.split(k, 3)
         g = jax.tree.map(lambda a: a[0], gates_lib.sample(k_course, pp))
-        g = jax.lax.fori_loop(0, jax.random.randint(k_start, (), 0, tune_imm.PRE + 1),
+        g = jax.lax.fori_loop(0, jax.random.randint(k_start, (), 1, tune_imm.PRE + 2),
                               lambda _, x: gates_lib.step_one(x, pp), g)
         return g.replace(seed=jax.random.bits(k_seed, (), jnp.uint32))
 
@@ -133,7 +135,8 @@ def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, ji
             zj, vj, j, kj = x
             k_u, k_seed, k_unit, k_acc = jax.random.split(kj, 4)
             parts = jax.lax.cond(j == 0, lambda: parts, lambda: step(parts))
-            logw = jnp.where(vj, logw - 0.5 * jnp.sum((parts.pos - zj) ** 2, -1) / sigma**2, logw)
+            # the first measurement is in the prior already (the positions drawn around it)
+            logw = jnp.where(vj & (j > 0), logw - 0.5 * jnp.sum((parts.pos - zj) ** 2, -1) / sigma**2, logw)
             logw = logw - jax.nn.logsumexp(logw)
             w = jnp.exp(logw)
 
@@ -169,7 +172,10 @@ def main(argv=None) -> None:
     ap.add_argument("--draws", type=int, default=64, help="futures drawn per step for the conditional mean")
     ap.add_argument("--particles", type=int, default=4096, help="the particle filter's particles (0: leave it out)")
     ap.add_argument("--jitter", type=float, nargs=2, default=[0.06, 0.006], metavar=("VEL", "ACC"),
-                    help="std of the roughening of a resampled particle's velocity and acceleration (units of s)")
+                    help="std of the roughening of a resampled particle's velocity and acceleration (units of "
+                         "the gate speed s, and of s per second)")
+    ap.add_argument("--seed", type=int, default=11, help="the windows' key (another seed: held-out windows)")
+    ap.add_argument("--out", default="manoeuvre_bound", help="results file name")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     base = dg.SCENARIOS[args.scenario]
@@ -177,7 +183,7 @@ def main(argv=None) -> None:
                        "state (no timer) / cv | state / cv |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in args.gate_mults:
         params = base.replace(gate_speed_mult=g * float(base.gate_speed_mult))
-        key = jax.random.fold_in(jax.random.PRNGKey(11), int(10 * g))
+        key = jax.random.fold_in(jax.random.PRNGKey(args.seed), int(10 * g))
         states, z, valid, L = tune_imm.track_states(params, key, args.windows, MANOEUVRE)
         truth = states.pos
         err = {"none": tune_imm.window_errors(None, params, z, valid, truth, L)[0]}
@@ -201,9 +207,9 @@ def main(argv=None) -> None:
         print(lines[-1], flush=True)
     table = "\n".join(lines)
     print("manoeuvre pattern, mean error at the crossing over the approach (m):\n" + table)
-    path = save_json("manoeuvre_bound", {
+    path = save_json(args.out, {
         "benchmark": "manoeuvre_bound", "command": "python benchmarks/manoeuvre_bound.py " + " ".join(argv or sys.argv[1:]),
-        "machine": machine(), "scenario": args.scenario, "windows": args.windows, "draws": args.draws,
+        "machine": machine(), "scenario": args.scenario, "windows": args.windows, "draws": args.draws, "seed": args.seed,
         "particles": args.particles, "jitter": args.jitter,
         "rows": rows, "table": table, "seconds": round(time.perf_counter() - t0, 1)})
     print(f"saved {path} ({time.perf_counter() - t0:.0f} s)")

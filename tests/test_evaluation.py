@@ -370,6 +370,14 @@ def test_eval_cli_bad_flags(tmp_path, args, needle, capsys, eval_main):
     assert needle in line, line
 
 
+def test_eval_cli_unwritable_out(tmp_path, capsys, eval_main):
+    run = make_run(tmp_path / "r")
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    line = one_error_line(capsys, lambda: eval_main("--run", run, "--out", blocker / "sub"))
+    assert "is not writable" in line, line
+
+
 @pytest.mark.slow  # eval.py in fresh processes
 def test_eval_cli_errors_from_outside(tmp_path):
     """From a fresh process: exit 2, one line, no traceback (an unwritable --out, a corrupt run)."""

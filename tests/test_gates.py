@@ -1,6 +1,8 @@
 """Gate motion: every pattern stays in the box, moves at the configured speed,
 is re-drawn at reset, and follows its own law."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,17 +20,25 @@ def only(pattern: str, **kw) -> dg.EnvParams:
     return dg.EnvParams(pattern_probs=probs, **kw)
 
 
+# EnvParams an argument, not a closure: one compile serves every pattern and speed of a shape.
+sample, step, step_one = jax.jit(gl.sample), jax.jit(gl.step), jax.jit(gl.step_one)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "steps"))
+def tracks(key, params, n, steps):
+    """n fresh courses (leaves (n, G, ...)) and their next ``steps`` states (leaves (steps, n, G, ...))."""
+    g = jax.vmap(gl.sample, in_axes=(0, None))(jax.random.split(key, n), params)
+
+    def body(g, _):
+        g2 = jax.vmap(gl.step, in_axes=(0, None))(g, params)
+        return g2, g2
+
+    return g, jax.lax.scan(body, g, None, length=steps)[1]
+
+
 def trajectories(params):
-    @jax.jit
-    def run(key):
-        g = jax.vmap(gl.sample, in_axes=(0, None))(jax.random.split(key, N), params)
-        def body(g, _):
-            g2 = jax.vmap(gl.step, in_axes=(0, None))(g, params)
-            return g2, g2.pos
-        _, pos = jax.lax.scan(body, g, None, length=T)
-        return g, pos  # pos (T, N, G, 2)
-    g0, pos = run(jax.random.PRNGKey(0))
-    return g0, np.concatenate([np.asarray(g0.pos)[None], np.asarray(pos)])
+    g0, gs = tracks(jax.random.PRNGKey(0), params, n=N, steps=T)
+    return g0, np.concatenate([np.asarray(g0.pos)[None], np.asarray(gs.pos)])  # pos (T + 1, N, G, 2)
 
 
 @pytest.mark.parametrize("pattern", dg.PATTERNS)
@@ -89,11 +99,11 @@ def test_reset_redraws_every_gate():
 
 def test_gate_speed_multiplier_applies_without_resampling():
     p1 = only("bounce")
-    g = gl.sample(jax.random.PRNGKey(2), p1)
+    g = sample(jax.random.PRNGKey(2), p1)
     lo, hi = gl.bounds(p1)
     g = g.replace(pos=jnp.broadcast_to(0.5 * (lo + hi), g.pos.shape))  # away from the walls: no bounce
-    a = gl.step(g, p1).pos - g.pos
-    b = gl.step(g, p1.replace(gate_speed_mult=2.0)).pos - g.pos
+    a = step(g, p1).pos - g.pos
+    b = step(g, p1.replace(gate_speed_mult=2.0)).pos - g.pos
     np.testing.assert_allclose(b, 2 * a, rtol=1e-4, atol=1e-7)
 
 
@@ -106,18 +116,7 @@ S, DT = 0.03 * 2.0, 0.5  # gate speed m/s, step s
 
 def odd_run(pattern, steps=120, n=64):
     p = only(pattern, **ODD).validate()
-
-    @jax.jit
-    def run(key):
-        g = jax.vmap(gl.sample, in_axes=(0, None))(jax.random.split(key, n), p)
-
-        def body(g, _):
-            g2 = jax.vmap(gl.step, in_axes=(0, None))(g, p)
-            return g2, g2
-
-        return g, jax.lax.scan(body, g, None, length=steps)[1]
-
-    g0, gs = run(jax.random.PRNGKey(4))
+    g0, gs = tracks(jax.random.PRNGKey(4), p, n=n, steps=steps)
     pos = np.concatenate([np.asarray(g0.pos)[None], np.asarray(gs.pos)]).astype(np.float64)  # (T+1, n, 2, 2)
     assert pos.shape[2] == 2  # two gates
     # the ring inside the box: centre within radius 0.4 of every wall of the 4 x 2.5 m cross-section
@@ -166,11 +165,11 @@ def test_bounce_moves_s_dt_a_step_in_a_straight_line_between_reflections():
 
 def test_manoeuvre_integrates_a_piecewise_constant_acceleration():
     p = only("manoeuvre", **ODD)
-    g = jax.tree.map(lambda a: a[0], gl.sample(jax.random.PRNGKey(3), p))
+    g = jax.tree.map(lambda a: a[0], sample(jax.random.PRNGKey(3), p))
     # by hand, one step: velocity s * unit, acceleration s * accel (m/s^2), kinematics of dt
     g = g.replace(pos=jnp.asarray([2.0, 1.2]), unit=jnp.asarray([0.6, -0.2]), accel=jnp.asarray([-0.4, 0.3]),
                   timer=jnp.int32(5))
-    g1 = gl.step_one(g, p)
+    g1 = step_one(g, p)
     v, a = S * np.array([0.6, -0.2]), S * np.array([-0.4, 0.3])
     np.testing.assert_allclose(g1.pos, np.array([2.0, 1.2]) + v * DT + 0.5 * a * DT**2, atol=1e-6)
     np.testing.assert_allclose(np.asarray(g1.unit) * S, v + a * DT, atol=1e-6)

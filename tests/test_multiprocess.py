@@ -6,8 +6,10 @@ first checkpoint: the survivor must end with one line, in seconds, and the
 folder keeps loading and flying. The 2-process sweep must equal the 1-process
 sweep cell for cell; two processes with one device each must train as one
 process with two devices (given its keys), bit for bit; bad input fails with
-one line and exit status 2. Every check here starts JAX in fresh processes,
-so the whole module is behind -m slow."""
+one line and exit status 2. The checks that start JAX in these processes (the
+runs that train or sweep, two processes that disagree on their flags or their
+env count) and the one that waits out a connect timeout are behind -m slow;
+the flags refused before JAX starts, each a fraction of a second, are not."""
 
 import json
 import os
@@ -30,8 +32,6 @@ ROOT = Path(__file__).resolve().parents[1]
 EPOCH_STEPS = 1600  # 5 training steps of 64 envs x 5 steps x 1 batch of the fast preset
 SMALL = ["--num-envs", "64", "--timesteps", str(4 * EPOCH_STEPS), "--epochs", "4", "--episodes", "64"]
 PROGRESS = ("train [", "sweep [", "sweep (process")  # the progress bar's lines
-
-pytestmark = pytest.mark.slow  # JAX in fresh processes
 
 
 # The PPO loop on test_ppo_loop's point mass: one process with two (forced)
@@ -163,6 +163,7 @@ def run(work, cache):
     return {"out": out, "logs": work, "trained": trained, "survivor_rc": survivor, "ended_after": ended_after}
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_two_processes_write_one_run_folder(run):
     out, logs, trained = run["out"], run["logs"], run["trained"]
     summary, config = trained["summary"], json.loads((out / "config.json").read_text())
@@ -178,6 +179,7 @@ def test_two_processes_write_one_run_folder(run):
         assert not lines(logs / f"train{i}.err"), (logs / f"train{i}.err").read_text()
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_resumed_with_two_processes_then_a_killed_peer_ends_the_survivor_with_one_line(run):
     out, trained = run["out"], run["trained"]
     assert run["survivor_rc"] == 2
@@ -192,6 +194,7 @@ def test_resumed_with_two_processes_then_a_killed_peer_ends_the_survivor_with_on
                                         "seed": 0, "optimizer_state": "restored"}]
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_the_run_folder_loads_and_flies(run):
     loaded = dg.load_run(run["out"])
     assert loaded.config["train"]["processes"] == 2
@@ -199,6 +202,7 @@ def test_the_run_folder_loads_and_flies(run):
     assert result["episodes"] == 128 and result["success_rate"] > 0.3, result
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_resume_refuses_another_process_count(run, tmp_path):
     res = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run["out"]), "--timesteps", "64"],
                          capture_output=True, text=True, cwd=ROOT, timeout=120)
@@ -207,6 +211,7 @@ def test_resume_refuses_another_process_count(run, tmp_path):
     assert "trained as 2 process(es) and resumes only as 2 (--num-processes 2), not 1" in errors[0]
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_sweep_over_two_processes_equals_one(run, work, cache):
     grid = ["--sweep", "speed", "--drone-mults", "1", "2", "--gate-mults", "1", "2", "3", "--episodes", "16",
             "--run", str(run["out"])]
@@ -223,6 +228,7 @@ def test_sweep_over_two_processes_equals_one(run, work, cache):
     assert "process 1 of 2: computed its share of the 6 cells" in (work / "sw1.out").read_text()
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_a_killed_coordinator_ends_the_other_process_with_one_line(work, cache):
     """Process 0 runs JAX's coordinator: without it JAX's runtime aborts the
     others itself (exit 134); the relay writes that as one line."""
@@ -241,6 +247,7 @@ def test_a_killed_coordinator_ends_the_other_process_with_one_line(work, cache):
     assert line.startswith("error: process 1: JAX's distributed runtime ended this process"), line
 
 
+@pytest.mark.slow  # two processes that train or sweep
 def test_two_processes_average_the_gradients_as_one_process_with_two_devices(work):
     """Brax's multi-device PPO (pmap, pmean of the gradients, psum of the
     normaliser) on one process with two devices, against two processes with
@@ -263,6 +270,7 @@ def test_two_processes_average_the_gradients_as_one_process_with_two_devices(wor
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow  # JAX in two fresh processes
 def test_processes_started_with_different_flags_exit_2_with_one_line(work, cache):
     procs = launch("train.py", ["--out", str(work / "differ")], work, "differ", cache,
                    own=[["--num-envs", "64"], ["--num-envs", "128"]])
@@ -282,8 +290,9 @@ def test_processes_started_with_different_flags_exit_2_with_one_line(work, cache
      "--coordinator and --num-processes given without --process-id"),
     ("eval.py", ["--process-id", "0"], "--process-id given without --coordinator and --num-processes"),
     ("train.py", ["--coordinator", "localhost", "--num-processes", "2", "--process-id", "0"], "is not HOST:PORT"),
-    ("train.py", ["--coordinator", "127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1",
-                  "--connect-timeout", "2"], "no coordinator answered within 2 s"),
+    pytest.param("train.py", ["--coordinator", "127.0.0.1:{port}", "--num-processes", "2", "--process-id", "1",
+                              "--connect-timeout", "2"], "no coordinator answered within 2 s",
+                 marks=pytest.mark.slow),  # waits out the 2 s connect timeout
 ])
 def test_bad_process_flags_exit_2_with_one_line(script, flags, needle, tmp_path):
     args = [f.format(port=free_port()) for f in flags]
@@ -308,6 +317,7 @@ def test_coordinator_port_taken_exits_2_with_one_line(tmp_path):
     assert res.returncode == 2 and len(errors) == 1 and f"port {port}, which is taken" in errors[0], res.stderr
 
 
+@pytest.mark.slow  # JAX in two fresh processes
 def test_num_envs_must_divide_over_every_process_device(work, cache):
     procs = launch("train.py", ["--num-envs", "63", "--out", str(work / "odd")], work, "odd", cache)
     assert wait_all(procs, timeout=120) == [2, 2]

@@ -52,7 +52,7 @@ def test_reduced_run_learns(trained):
 def test_the_trained_policy_flies_the_course_in_a_plain_loop(trained):
     """The reduced default training checked from outside the trainer and
     evaluation.py: load_run's policy through the core reset/step in a Python
-    loop over steps (the -m slow test does the same for the full default run).
+    loop over steps (test_default_training_flies_the_course does the same for the full default run).
     The untrained policy's success on this course: 62.5 % (test above)."""
     out, result = trained
     run = load_run(out)
