@@ -101,10 +101,7 @@ def conditional_mean_errors(p: dg.EnvParams, states, L, key, draws: int, timer_k
         return jax.vmap(lambda g, hj, kj: jnp.mean(jax.vmap(lambda kk: future(g, hj, kk))(kj), 0))(w, h, keys)
 
     pred = jax.jit(jax.vmap(one_window))(states, L, jax.random.split(key, L.shape[0]))
-    target = jnp.take_along_axis(states.pos, L[:, None, None], axis=1)[:, 0]
-    mask = jnp.arange(W)[None] < L[:, None]
-    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
-    return jnp.sum(err * mask, 1) / jnp.sum(mask, 1)
+    return tune_imm.crossing_errors(pred, states.pos, L)
 
 
 def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, jitter: tuple[float, float]):
@@ -156,10 +153,7 @@ def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, ji
         return jax.lax.scan(body, (parts, jnp.full(N, -jnp.log(N))), xs)[1]
 
     pred = jax.jit(jax.vmap(window))(jax.random.split(key, L.shape[0]), z, valid, L)
-    target = jnp.take_along_axis(truth, L[:, None, None], axis=1)[:, 0]
-    mask = jnp.arange(W)[None] < L[:, None]
-    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
-    return jnp.sum(err * mask, 1) / jnp.sum(mask, 1)
+    return tune_imm.crossing_errors(pred, truth, L)
 
 
 def main(argv=None) -> None:

@@ -87,13 +87,26 @@ def track_states(params: dg.EnvParams, key: jax.Array, n: int, pattern: int):
     return states, z, valid, L
 
 
+def approach_weights(L: jax.Array) -> jax.Array:
+    """(n, W): 1 / L on the steps j < L of each window's approach, 0 after (a mean over the approach)."""
+    mask = jnp.arange(WINDOW)[None] < L[:, None]
+    return mask / jnp.sum(mask, axis=1, keepdims=True)
+
+
+def crossing_errors(pred: jax.Array, truth: jax.Array, L: jax.Array) -> jax.Array:
+    """Mean distance (n,) between the predictions (n, W, 2) at the steps j < L
+    of each window and its true centre at step L (truth (n, W, 2))."""
+    target = jnp.take_along_axis(truth, L[:, None, None], axis=1)[:, 0]   # (n, 2)
+    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
+    return jnp.sum(err * approach_weights(L), axis=1)
+
+
 def window_errors(cfg: imm.IMMConfig | None, params: dg.EnvParams, z, valid, truth, L):
     """Mean distance (n,) between the prediction at each step j < L and the
-    true centre at step L, and the mean mode probabilities (n, M) over those steps."""
+    true centre at step L (``crossing_errors``), and the mean mode probabilities
+    (n, M) over those steps."""
     lo, hi = gates_lib.bounds(params)
     steps = jnp.arange(WINDOW)
-    target = jnp.take_along_axis(truth, L[:, None, None], axis=1)[:, 0]   # (n, 2)
-    mask = steps[None] < L[:, None]                                        # (n, W)
 
     if cfg is None:  # no prediction: the last valid measurement
         def hold(last, zv):
@@ -119,9 +132,7 @@ def window_errors(cfg: imm.IMMConfig | None, params: dg.EnvParams, z, valid, tru
             return jax.lax.scan(body, s0, (zs, vs, steps))[1]
 
         pred, probs = jax.vmap(run)(z, valid, L)
-    err = jnp.linalg.norm(pred - target[:, None], axis=-1)
-    w = mask / jnp.sum(mask, axis=1, keepdims=True)
-    return jnp.sum(err * w, axis=1), jnp.einsum("nw,nwm->nm", w, probs)
+    return crossing_errors(pred, truth, L), jnp.einsum("nw,nwm->nm", approach_weights(L), probs)
 
 
 # --- parameters <-> EnvParams -------------------------------------------------------
