@@ -20,12 +20,14 @@ _ATTRS = {
     "OBS_SIZE": "dronegates_jax.env", "OUTCOMES": "dronegates_jax.env", "PAPER_FILTER": "dronegates_jax.scenarios",
     "SCENARIOS": "dronegates_jax.scenarios",
     "load_run": "dronegates_jax.run_folder", "evaluate": "dronegates_jax.evaluation",
+    # needs the gymnax extra; loads (and imports gymnax) only when asked for
+    "make_gymnax": "dronegates_jax.gymnax_env",
 }
 _SUBMODULES = ("imm", "env", "gates", "geometry", "params", "trajectory", "evaluation", "training", "ppo_loop",
-               "networks", "run_folder", "brax_env",
-               "gym_env", "plots", "figures", "scripted", "io", "cli", "scenarios", "presets", "train_config",
-               "compilation", "evaluator", "resume", "run_plan", "checkpoints", "epochs", "program_cache", "course",
-               "overrides", "distributed")
+               "networks", "run_folder", "brax_env", "gym_env", "gymnax_env",
+               "plots", "figures", "scripted", "io", "cli", "scenarios", "presets", "train_config", "compilation",
+               "evaluator", "resume", "run_plan", "checkpoints", "epochs", "program_cache", "course", "overrides",
+               "distributed")
 
 __all__ = sorted(_ATTRS) + ["ACTION_SIZE", "imm"]
 
