@@ -142,10 +142,7 @@ def _switch(gate: GateState, params: EnvParams) -> GateState:
     """Starts a new manoeuvre segment where the timer has run out: a target
     velocity in the unit disc, reached by constant acceleration over a random
     number of steps, so speed never exceeds s."""
-    u = _hash_uniforms(gate.seed, gate.count, 3)
-    n_lo, n_hi = params.manoeuvre_interval[0], params.manoeuvre_interval[1]
-    n = jnp.clip(jnp.floor(n_lo + u[0] * (n_hi - n_lo + 1.0)), n_lo, n_hi)
-    target = _in_disc(u[1], u[2])
+    n, target = _draws(gate.seed, gate.count, params)
     due = (gate.pattern == MANOEUVRE) & (gate.timer <= 0)
     return gate.replace(
         accel=jnp.where(due, (target - gate.unit) / (n * params.dt), gate.accel),
@@ -163,11 +160,38 @@ def _reflect(pos, unit, accel, lo, hi):
     return jnp.clip(pos, lo, hi), unit * flip, accel * flip
 
 
+_SPLIT = 4097.0  # 2^12 + 1: Veltkamp's constant, splits a float32 into two halves of <= 12 bits
+
+
+def remainder(x: jax.Array, y: jax.Array) -> jax.Array:
+    """``jnp.mod(x, y)`` for y > 0 and |x / y| < 2^12, bitwise (but for the
+    sign of a zero), without a library call: XLA:CPU lowers ``jnp.mod`` to one
+    scalar ``fmodf`` call per element, this to a few vector instructions.
+
+    ``jnp.mod`` is fmod's exact r = x - trunc(x / y) y, moved up by y (one
+    rounding) where negative: in both cases the exact x - f y rounded once,
+    f = floor of the exact quotient. n = floor(fl(x / y)) is f or f + 1
+    (rounding never crosses the representable f downwards). y = yh + yl
+    (Veltkamp: <= 12 significant bits each), so n yh and n yl are exact for
+    |n| < 2^12, x - n yh is exact (Sterbenz; n = -1, where it need not be, is
+    taken directly as x + y) and the second subtraction rounds the exact
+    x - n y once. Where n = f + 1 that is the tiny negative x - n y, exact,
+    and adding y gives x - f y rounded once, as fmod then the move do. A
+    power-of-two span (the default course) has yl = 0."""
+    c = _SPLIT * y
+    yh = c - (c - y)
+    yl = y - yh
+    n = jnp.floor(x / y)
+    r = (x - n * yh) - n * yl
+    r = jnp.where(n == -1.0, x + y, r)
+    return jnp.where(r < 0, r + y, r)
+
+
 def fold(p: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
     """Folds positions p (..., 2) back into [lo, hi] as elastic bounces at its
     edges would (a triangle wave); p inside is unchanged."""
     span = hi - lo
-    u = jnp.mod(p - lo, 2.0 * span)
+    u = remainder(p - lo, 2.0 * span)
     return lo + span - jnp.abs(u - span)
 
 
@@ -204,12 +228,76 @@ def step(gates: GateState, params: EnvParams) -> GateState:
     return jax.vmap(step_one, in_axes=(0, None))(gates, params)
 
 
+def _draws(seed: jax.Array, count: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """The segment ``_switch`` starts at switch number ``count``: its length n
+    (steps, float) and its target velocity (2,) in units of s."""
+    u = _hash_uniforms(seed, count, 3)
+    n_lo, n_hi = params.manoeuvre_interval[0], params.manoeuvre_interval[1]
+    n = jnp.clip(jnp.floor(n_lo + u[0] * (n_hi - n_lo + 1.0)), n_lo, n_hi)
+    return n, _in_disc(u[1], u[2])
+
+
+ROLLOUT_DRAWS = 8
+"""Manoeuvre segments ``rollout_position`` draws ahead at a time (a batch of
+gates draws again, all together, only where one of them runs out)."""
+
+
 def rollout_position(gate: GateState, k: jax.Array, params: EnvParams, k_max: int | None = None) -> jax.Array:
-    """True centre (2,) of one gate after k more steps (k traced; the loop runs
-    k times, ``k_max`` caps it)."""
-    def body(_, g):
-        return step_one(g, params)
+    """True centre (2,) of one gate after k more steps (k traced, ``k_max``
+    caps it): bitwise ``step_one`` applied k times, without its cost per step.
+
+    Only the position is carried: a sinusoid's or circle's position k steps on
+    depends on its phase alone, so the loop adds the phase increment k times
+    and takes sin / cos once at the end; bounce and manoeuvre integrate and
+    reflect step by step (a few flops); the manoeuvre's random segments
+    (hash, sqrt, sin, cos each) are drawn ROLLOUT_DRAWS at a time before the
+    steps that use them, not at every step."""
+    lo, hi = bounds(params)
+    s, dt = speed(params), params.dt
     k = jnp.asarray(k, jnp.int32)
     if k_max is not None:
         k = jnp.minimum(k, k_max)
-    return jax.lax.fori_loop(0, k, body, gate).pos
+    p = gate.pattern
+    man = p == MANOEUVRE
+    moving_lin = (p == BOUNCE) | man
+    size = jnp.maximum(gate.size, 1e-6)
+    dphase = jnp.where(p == CIRCLE, gate.spin, 1.0) * s * dt / size
+    js = jnp.arange(ROLLOUT_DRAWS, dtype=jnp.uint32)
+
+    def lin_step(c, n, target):
+        """One step of step_one's bounce / manoeuvre branch and its switch."""
+        i, pos, unit, accel, phase, timer, count = c
+        a = jnp.where(man, accel, 0.0)
+        lin_pos = pos + s * (unit * dt + 0.5 * a * dt**2)
+        lin_unit = unit + a * dt
+        lin_pos, lin_unit, lin_accel = _reflect(lin_pos, lin_unit, accel, lo, hi)
+        pos = jnp.where(moving_lin, jnp.clip(lin_pos, lo, hi), pos)
+        unit = jnp.where(moving_lin, lin_unit, unit)
+        accel = jnp.where(man, lin_accel, accel)
+        timer = timer - man.astype(jnp.int32)
+        due = man & (timer <= 0)
+        accel = jnp.where(due, (target - unit) / (n * params.dt), accel)
+        timer = jnp.where(due, n.astype(jnp.int32), timer)
+        return i + 1, pos, unit, accel, phase + dphase, timer, count + due.astype(jnp.uint32)
+
+    def chunk(c):
+        count0 = c[6]
+        ns, targets = jax.vmap(_draws, in_axes=(None, 0, None))(gate.seed, count0 + js, params)  # (J,), (J, 2)
+
+        def more(c):
+            i, timer, count = c[0], c[5], c[6]
+            need = man & (timer - 1 <= 0)  # the next step switches
+            return (i < k) & ~(need & (count - count0 >= ROLLOUT_DRAWS))
+
+        def body(c):
+            j = jnp.minimum(c[6] - count0, ROLLOUT_DRAWS - 1).astype(jnp.int32)
+            return lin_step(c, ns[j], targets[j])
+
+        return jax.lax.while_loop(more, body, c)
+
+    init = (jnp.zeros((), jnp.int32), gate.pos, gate.unit, gate.accel, gate.phase, gate.timer, gate.count)
+    _, lin_pos, _, _, phase, _, _ = jax.lax.while_loop(lambda c: c[0] < k, chunk, init)
+    sin_pos = gate.anchor + gate.size * jnp.sin(phase) * gate.unit
+    circ_pos = gate.anchor + gate.size * _angle_vector(phase)
+    pos = jnp.select([p == STATIC, moving_lin, p == SINUSOID], [gate.pos, lin_pos, sin_pos], circ_pos)
+    return jnp.where(k > 0, jnp.clip(pos, lo, hi), gate.pos)
