@@ -198,6 +198,74 @@ def _predicted_path(state: EnvState, params: EnvParams) -> jax.Array:
     return gates_lib.fold(imm.predict_path(state.filt, HORIZON_GRID, cfg), lo, hi)
 
 
+SEARCH_ROWS = 48
+"""Rows of the predicted path ``search_window``'s search evaluates at once: the
+window of the default course (lateral reach 4.5 m / 0.1 m a step, + 2) fits
+in one such chunk; a wider one (a slower drone) takes more."""
+
+
+def search_window(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """First and last k (int32, inclusive) between which ``intercept`` over the
+    whole path always finds its answer, from bounds on ``reach_excess``:
+
+    need(k) >= a = dx / x step, so no k < ceil(a) is reachable; every folded
+    centre lies in [lo, hi], so need(k) <= c = max(a, the lateral reach to
+    the farther edge), and every k >= ceil(c) is. The earliest reachable k
+    thus lies in [ceil(a), ceil(c)]; where none is (k capped at max_horizon
+    below ceil(c)), the least-missed k has excess <= c - kmax, which no k
+    below kmax - (c - a) can match (excess >= a - k). One row of slack on each
+    side covers round-off in these bounds. Width ceil(c - a) + 2 rows."""
+    per_step = full_step(params)
+    lo, hi = gates_lib.bounds(params)
+    a = jnp.maximum(_target(state, params, true=False)[0] - state.pos[0], 0.0) / per_step[0]
+    far = jnp.maximum(jnp.abs(hi - state.pos[1:]), jnp.abs(state.pos[1:] - lo)) / per_step[1:]
+    far = jnp.where(state.gates_passed >= params.num_gates, 0.0, jnp.max(far))  # the end: x only
+    c = jnp.maximum(a, far)
+    kmax = jnp.clip(jnp.floor(params.max_horizon), 0.0, HORIZON_GRID - 1)
+    last = jnp.minimum(jnp.ceil(c) + 1.0, kmax)
+    first = jnp.maximum(last - jnp.ceil(c - a) - 1.0, 0.0)
+    return first.astype(jnp.int32), last.astype(jnp.int32)
+
+
+def windowed_intercept(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """``intercept(_predicted_path(state))`` and that path's row at it, (k
+    (steps), centre (2,) m), searching only the rows of ``search_window``
+    (SEARCH_ROWS at a time) and folding only those: one argmin over the key
+    k - K where reachable (the earliest wins), the excess where not (the
+    least wins), ties to the earlier k as argmin's are. The unfolded path is
+    still the one matrix product (K, 3M) @ (3M, 2) of ``imm.predict_path``:
+    its rows are then bitwise the reference's (a row's own dot product sums
+    in another order)."""
+    cfg = filter_config(params)
+    lo, hi = gates_lib.bounds(params)
+    raw = imm.predict_path(state.filt, HORIZON_GRID, cfg)  # (K, 2), unfolded
+    first, last = search_window(state, params)
+    rows = jnp.arange(SEARCH_ROWS, dtype=jnp.int32)
+
+    def chunk(start):
+        ks = start + rows
+        centres = gates_lib.fold(raw[jnp.minimum(ks, HORIZON_GRID - 1)], lo, hi)  # (R, 2)
+        kf = ks.astype(jnp.float32)
+        excess = reach_excess(kf, centres, state, params)
+        key = jnp.where(ks > last, jnp.inf, jnp.where(excess <= 0.0, kf - HORIZON_GRID, excess))
+        i = jnp.argmin(key)
+        return key[i], kf[i], centres[i]
+
+    def more(c):
+        return c[0] <= last
+
+    def body(c):
+        start, best = c[0], c[1:]
+        new = chunk(start)
+        better = new[0] < best[0]  # strictly: an earlier chunk keeps a tie
+        return (start + SEARCH_ROWS, *(jnp.where(better, n, b) for n, b in zip(new, best)))
+
+    # The first chunk outside the loop: where every window fits in it (the
+    # default course), the loop's body never runs.
+    c = jax.lax.while_loop(more, body, (first + SEARCH_ROWS, *chunk(first)))
+    return c[2], c[3]
+
+
 def _crossing_prediction(state: EnvState, params: EnvParams):
     """The gate centre (y, z) the observation predicts for the crossing time,
     the true centre then, and the crossing time k (steps): ``intercept`` by
@@ -222,9 +290,7 @@ def _crossing_prediction(state: EnvState, params: EnvParams):
             pred = state.meas
             k = intercept_at_rest(pred, state, params)
         else:
-            path = _predicted_path(state, params)
-            k = intercept(path, state, params)
-            pred = path[k.astype(jnp.int32)]
+            k, pred = windowed_intercept(state, params)
         truth = gates_lib.rollout_position(active, k, params)
     done_all = state.gates_passed >= params.num_gates
     pred = jnp.where(done_all, state.pos[1:], pred)
