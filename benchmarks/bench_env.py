@@ -19,23 +19,49 @@ filter and the rest (observation, prediction search, reward, termination),
 and XLA's cost analysis counts the flops of one env step, of the IMM's and of
 the point mass's, per env step.
 Saves benchmarks/results/bench_env.json.
+
+    python benchmarks/bench_env.py --baseline REF [--envs 1024 8192] [--modes none imm] [--pairs 5]
+
+The step of commit REF (``git archive`` into a temporary folder) against the
+working tree's, each timed in its own process, alternated A/B/A/B (``pairs``
+pairs), the same batches, params and scan; each process gives its median
+over ``repeats`` calls, the figure is the median over processes and the
+ratio of medians (working tree's steps/s / REF's). Process CPU time is
+recorded beside wall time (the machine is shared: CPU time is the less
+disturbed by other work). The first process of each side also gives the
+breakdown per part (gate motion, IMM step, crossing prediction, observation
+and reward) at the largest batch, XLA's flops per env step
+(``compiled.cost_analysis()``) and the library calls in the compiled step's
+object code (call sites of ``fmodf``, ``sinf``, ``cosf``, ``sincosf`` in the
+code XLA emits, from ``--xla_dump_to``). Saves
+benchmarks/results/bench_env_baseline.json.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+# --src DIR (a --baseline worker): time the package in DIR, a checkout of another commit
+_SRC = sys.argv[sys.argv.index("--src") + 1] if "--src" in sys.argv else str(ROOT)
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, _SRC)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
 from benchmarks._common import describe, machine, save_json  # noqa: E402
+
+LIBCALLS = ("fmodf", "sinf", "cosf", "sincosf")
 
 
 def make_run(n: int, steps: int, params: dg.EnvParams):
@@ -77,15 +103,19 @@ def make_point_mass_run(n: int, steps: int):
     return jax.jit(run)
 
 
-def _time(run, params, repeats: int) -> tuple[float, list[float]]:
+def _time(run, params, repeats: int, cpu: list | None = None) -> tuple[float, list[float]]:
+    """First call's seconds (compile + run) and the wall seconds of ``repeats``
+    more; ``cpu`` (a list) receives each one's process CPU seconds."""
     t0 = time.perf_counter()
     run(jax.random.PRNGKey(0), params).block_until_ready()
     first = time.perf_counter() - t0
     times = []
     for i in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         run(jax.random.PRNGKey(i + 1), params).block_until_ready()
         times.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return first, times
 
 
@@ -97,12 +127,14 @@ def point_mass(n: int, steps: int, repeats: int) -> dict:
 
 def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
     params = dg.EnvParams(obs_mode=mode)
-    compile_s, times = _time(make_run(n, steps, params), params, repeats)
+    cpu = []
+    compile_s, times = _time(make_run(n, steps, params), params, repeats, cpu)
     med = statistics.median(times)
     return {"num_envs": n, "obs_mode": mode, "steps": steps, "repeats": repeats,
             "first_call_s": round(compile_s, 3), "median_s": round(med, 5),
             "steps_per_s": round(n * steps / med), "min_s": round(min(times), 5),
-            "best_steps_per_s": round(n * steps / min(times))}
+            "best_steps_per_s": round(n * steps / min(times)),
+            "cpu_median_s": round(statistics.median(cpu), 5)}
 
 
 def breakdown(n: int, steps: int, repeats: int, whole: dict | None = None, reference: dict | None = None) -> dict:
@@ -177,15 +209,154 @@ def flops(n: int) -> dict:
     }
 
 
+def crossing_ms(n: int, repeats: int) -> float:
+    """ms of the crossing prediction (the predicted centre and k, imm) alone,
+    for n envs at reset."""
+    from dronegates_jax import env as core
+
+    params = dg.EnvParams()
+    _, s = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), n), params)
+    fn = jax.jit(lambda s, p: [x for i, x in enumerate(jax.vmap(core._crossing_prediction, in_axes=(0, None))(
+        s, core._as_jax(p))) if i != 1])  # the true centre (info only) left out, as the timed step drops it
+    jax.block_until_ready(fn(s, params))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(s, params))
+        times.append(time.perf_counter() - t0)
+    return round(1e3 * statistics.median(times), 4)
+
+
+def libcalls(dump: Path) -> dict:
+    """Call sites of LIBCALLS in the object code XLA emitted into ``dump``
+    (relocations naming them, per compiled module whose name has env_step_probe)."""
+    counts = dict.fromkeys(LIBCALLS, 0)
+    objs = sorted(dump.glob("*env_step_probe*.o"))
+    for obj in objs:
+        out = subprocess.run(["objdump", "-r", str(obj)], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            parts = line.split()
+            if len(parts) >= 3:
+                sym = parts[2].split("-")[0].split("+")[0]
+                if sym in counts:
+                    counts[sym] += 1
+    return {"object_files": len(objs), **counts}
+
+
+def worker(args) -> None:
+    """One side of --baseline: the rows (and with --parts the breakdown, the
+    flops and the library calls) of the package on sys.path, as JSON to --json."""
+    rows = [measure(n, mode, args.steps, args.repeats) for n in args.envs for mode in args.modes]
+    out = {"src": _SRC, "rows": rows}
+    if args.parts:
+        n = max(args.envs)
+        imm_row = next((r for r in rows if r["num_envs"] == n and r["obs_mode"] == "imm"), None)
+        parts = breakdown(n, args.steps, args.repeats, imm_row, {"median_s": 0.0})
+        parts.pop("point_mass_step_ms")
+        # one call on states at reset, outside a scan (so not a part of env_step_ms's sum)
+        parts["crossing_standalone_ms"] = crossing_ms(n, args.repeats)
+        out["breakdown"] = parts
+        out["cost_analysis"] = flops(n)
+        params = dg.EnvParams()
+        keys = jax.random.split(jax.random.PRNGKey(0), n)
+        _, state = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(keys, params)
+
+        def env_step_probe(k, s, a, p):
+            return jax.vmap(dg.step, in_axes=(0, 0, 0, None))(k, s, a, p)[:4]
+
+        jax.jit(env_step_probe).lower(keys, state, jnp.zeros((n, 3)), params).compile()
+        out["libcalls"] = libcalls(Path(args.dump))
+    Path(args.json).write_text(json.dumps(out))
+
+
+def baseline(args, facts: dict) -> None:
+    """A/B/A/B: REF's step and the working tree's, each in its own process."""
+    ref = subprocess.run(["git", "rev-parse", "--short", args.baseline], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout.strip()
+    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+                          check=True).stdout.strip()
+    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                                text=True, cwd=ROOT).stdout.strip())
+    with tempfile.TemporaryDirectory(prefix="bench_env_baseline_") as tmp:
+        tmp = Path(tmp)
+        src_ref = tmp / "ref"
+        src_ref.mkdir()
+        archive = subprocess.run(["git", "archive", ref, "dronegates_jax"], capture_output=True, cwd=ROOT, check=True)
+        subprocess.run(["tar", "-x", "-C", str(src_ref)], input=archive.stdout, check=True)
+        sides = {"baseline": str(src_ref), "work": str(ROOT)}
+        runs = {name: [] for name in sides}
+        for pair in range(args.pairs):
+            for name, src_dir in sides.items():
+                out = tmp / f"{name}_{pair}.json"
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--src", src_dir, "--json", str(out),
+                       "--envs", *map(str, args.envs), "--modes", *args.modes, "--steps", str(args.steps),
+                       "--repeats", str(args.repeats)]
+                env = dict(os.environ)
+                if pair == 0:
+                    dump = tmp / f"dump_{name}"
+                    cmd += ["--parts", "--dump", str(dump)]
+                    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_dump_to={dump}"
+                                        " --xla_dump_hlo_module_re=.*env_step_probe.*").strip()
+                subprocess.run(cmd, check=True, cwd=ROOT, env=env)
+                runs[name].append(json.loads(out.read_text()))
+                r = runs[name][-1]["rows"]
+                print(f"pair {pair + 1}/{args.pairs} {name:8s}: " + ", ".join(
+                    f"{x['obs_mode']} {x['num_envs']}: {x['steps_per_s'] / 1e6:.3f} M/s" for x in r), flush=True)
+    rows = []
+    for i, row in enumerate(runs["work"][0]["rows"]):
+        med = {name: statistics.median(run["rows"][i]["median_s"] for run in runs[name]) for name in runs}
+        cpu = {name: statistics.median(run["rows"][i]["cpu_median_s"] for run in runs[name]) for name in runs}
+        n, steps = row["num_envs"], row["steps"]
+        rows.append({"num_envs": n, "obs_mode": row["obs_mode"], "steps": steps, "repeats": row["repeats"],
+                     "baseline_steps_per_s": round(n * steps / med["baseline"]),
+                     "work_steps_per_s": round(n * steps / med["work"]),
+                     "ratio": round(med["baseline"] / med["work"], 3),
+                     "cpu_ratio": round(cpu["baseline"] / cpu["work"], 3),
+                     "baseline_median_s_per_process": [run["rows"][i]["median_s"] for run in runs["baseline"]],
+                     "work_median_s_per_process": [run["rows"][i]["median_s"] for run in runs["work"]]})
+        print(f"{row['obs_mode']:6s} {n:6d} envs: {ref} {rows[-1]['baseline_steps_per_s'] / 1e6:.3f} M steps/s, "
+              f"working tree {rows[-1]['work_steps_per_s'] / 1e6:.3f} M: {rows[-1]['ratio']:.2f} x "
+              f"(CPU time {rows[-1]['cpu_ratio']:.2f} x)", flush=True)
+    first = {name: runs[name][0] for name in runs}
+    for name in runs:
+        c = first[name]["cost_analysis"]
+        print(f"{name}: breakdown {first[name]['breakdown']}; flops per env step {c['env_step']['flops_per_env_step']:.0f}"
+              f" (IMM {c['imm_step']['flops_per_env_step']:.0f}); library calls {first[name]['libcalls']}", flush=True)
+    path = save_json("bench_env_baseline", {
+        "benchmark": "bench_env --baseline", "command": "python benchmarks/bench_env.py " + " ".join(sys.argv[1:]),
+        "machine": facts, "baseline": ref, "work": head + ("+uncommitted" if dirty else ""), "pairs": args.pairs,
+        "results": rows, "breakdown": {name: first[name]["breakdown"] for name in runs},
+        "cost_analysis": {name: first[name]["cost_analysis"] for name in runs},
+        "libcalls": {name: first[name]["libcalls"] for name in runs}})
+    print(f"saved {path}")
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--envs", type=int, nargs="+", default=[1, 256, 1024, 8192])
     ap.add_argument("--modes", nargs="+", default=["none", "imm"], choices=dg.OBS_MODES)
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--baseline", metavar="REF", help="time the step of commit REF against the working tree's")
+    ap.add_argument("--pairs", type=int, default=5, help="--baseline: A/B pairs of processes")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--src", help=argparse.SUPPRESS)
+    ap.add_argument("--json", help=argparse.SUPPRESS)
+    ap.add_argument("--parts", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--dump", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker:
+        return worker(args)
     facts = machine()
     print(describe(facts), flush=True)
+    if args.baseline:
+        if argv is None and "--envs" not in sys.argv:
+            args.envs = [1024, 8192]
+        if argv is None and "--steps" not in sys.argv:
+            args.steps = 50
+        if argv is None and "--repeats" not in sys.argv:
+            args.repeats = 3
+        return baseline(args, facts)
     rows, reference = [], {}
     for n in args.envs:
         reference[n] = point_mass(n, args.steps, args.repeats)
