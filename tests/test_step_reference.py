@@ -66,14 +66,15 @@ def _same(a, b, what):
     assert not bad.any(), f"{what}: {bad.sum()} of {bad.size} differ, e.g. {a[bad][:3]} vs {b[bad][:3]}"
 
 
+_SLOW = pytest.mark.slow  # the default suite keeps one case per filter mode and the wide window
 CASES = [  # (scenario, obs mode, gate speed multiplier, extra changes)
     ("paper", "imm", 1.0, {}),
-    ("paper", "cv", 3.0, {"meas_dropout": 0.3}),
+    pytest.param("paper", "cv", 3.0, {"meas_dropout": 0.3}, marks=_SLOW),
     ("paper", "none", 10.0, {"meas_noise_std": 0.05}),
-    ("paper", "oracle", 5.0, {}),
-    ("intercept", "imm", 2.0, {}),
+    pytest.param("paper", "oracle", 5.0, {}, marks=_SLOW),
+    pytest.param("intercept", "imm", 2.0, {}, marks=_SLOW),
     ("intercept", "cv", 1.0, {}),
-    ("intercept", "none", 1.0, {"drone_speed_mult": 0.5}),
+    pytest.param("intercept", "none", 1.0, {"drone_speed_mult": 0.5}, marks=_SLOW),
     ("intercept", "imm", 10.0, {"drone_speed_mult": 0.4, "meas_dropout": 0.8}),
 ]
 
