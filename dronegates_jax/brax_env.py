@@ -21,7 +21,11 @@ task (the observation carries the elapsed-time fraction), so running out of
 time is a terminal failure and ``truncation`` stays 0.
 
 The adapter holds its ``EnvParams`` (Brax's API has no params argument);
-evaluation sweeps use the functional API, where params are arguments.
+evaluation sweeps use the functional API, where params are arguments. A
+curriculum (``course_start``) is the exception: those fields of the
+course are read from ``state.info["course"]`` (one value per env), which the
+trainer moves towards the course's own values as training goes on
+(``curriculum.py``), so changing them recompiles nothing.
 """
 
 from __future__ import annotations
@@ -51,11 +55,16 @@ class DroneGatesEnv(Env):
     """One episode of the course as a Brax env (no auto-reset; see AutoReset).
 
     ``pipeline_state`` is the core ``EnvState``; ``info["rng"]`` the key the
-    next step (and the next reset) draws from."""
+    next step (and the next reset) draws from. With ``course_start`` (scalar
+    EnvParams field -> its value at the start of a curriculum),
+    ``info["course"]`` maps each of those fields to the value this env's
+    course has now (float32: ``course_start``'s at a reset unless ``reset`` is
+    given others), and every step uses those values."""
 
-    def __init__(self, params: EnvParams | None = None):
+    def __init__(self, params: EnvParams | None = None, course_start: dict[str, float] | None = None):
         self._params = (params or EnvParams()).validate()
         self._jparams = jax.tree.map(jnp.asarray, self._params)
+        self.course_start = dict(course_start or {})
 
     @property
     def params(self) -> EnvParams:
@@ -81,17 +90,29 @@ class DroneGatesEnv(Env):
     def timeout_is_terminal(self) -> bool:
         return float(self._params.penalty_timeout) != 0.0
 
-    def reset(self, rng: jax.Array) -> State:
+    def course_params(self, course: dict[str, jax.Array] | None) -> EnvParams:
+        """The EnvParams an episode runs on: the env's, with ``course``'s values
+        (curriculum field -> float32 scalar) in place of its own."""
+        return self._jparams.replace(**course) if course else self._jparams
+
+    def reset(self, rng: jax.Array, course: dict[str, jax.Array] | None = None) -> State:
+        """A fresh episode; ``course`` (curriculum field -> value) defaults to ``course_start``."""
         key_reset, key_next = jax.random.split(rng)
-        obs, es = core.reset(key_reset, self._jparams)
+        if self.course_start:
+            course = {name: jnp.asarray((course or self.course_start)[name], jnp.float32)
+                      for name in self.course_start}
+        obs, es = core.reset(key_reset, self.course_params(course))
         zero = jnp.zeros((), jnp.float32)
+        info = {"rng": key_next, "truncation": zero}
+        if self.course_start:
+            info["course"] = course
         return State(pipeline_state=es, obs=obs, reward=zero, done=zero,
-                     metrics={name: zero for name in METRICS},
-                     info={"rng": key_next, "truncation": zero})
+                     metrics={name: zero for name in METRICS}, info=info)
 
     def step(self, state: State, action: jax.Array) -> State:
         key_next, key_step = jax.random.split(state.info["rng"])
-        obs, es, reward, done, info = core.step(key_step, state.pipeline_state, action, self._jparams)
+        params = self.course_params(state.info.get("course"))
+        obs, es, reward, done, info = core.step(key_step, state.pipeline_state, action, params)
         done_f = done.astype(jnp.float32)
         truncation = info["truncated"] & (not self.timeout_is_terminal)
         state.metrics.update(_metrics(info, done_f))  # in place: Brax's eval scan adds keys to this dict
@@ -132,9 +153,13 @@ class AutoReset(Wrapper):
         done = state.done
         state.info.update(steps=steps, episode_done=done)
 
-        # Fresh episodes for the finished ones: reset from each env's own key,
-        # then keep the key stream going (reset consumed one split of it).
-        fresh = jax.vmap(self.env.unwrapped.reset)(state.info["rng"])
+        # Fresh episodes for the finished ones: reset from each env's own key
+        # (and its curriculum's course, if any), then keep the key stream
+        # going (reset consumed one split of it).
+        if "course" in state.info:
+            fresh = jax.vmap(self.env.unwrapped.reset)(state.info["rng"], state.info["course"])
+        else:
+            fresh = jax.vmap(self.env.unwrapped.reset)(state.info["rng"])
 
         def where_done(new, old):
             mask = jnp.reshape(done, done.shape + (1,) * (old.ndim - done.ndim)) > 0.5

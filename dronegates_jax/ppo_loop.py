@@ -145,6 +145,9 @@ class PPOLoop:
     with the same settings loads them instead of tracing them; ``description``
     then says what the env and the network factory bake in (JSON-able: the
     preset and env parameters), the loop adds its own settings.
+    ``course_schedule`` (a curriculum, curriculum.py) maps the env-step count
+    (a float32 scalar) to course values; each rollout starts by writing them
+    into every env's ``info["course"]`` (the env's reset must create that dict).
     ``compiler_options`` (XLA's) are used for the compiles of the
     initialisation, the reset and collect: the programs that step the envs,
     where XLA's compile is most of the cost; learn, where most of the run time
@@ -153,7 +156,8 @@ class PPOLoop:
     def __init__(self, env: envs.Env, settings: PPOSettings, network_factory: Callable, num_envs: int,
                  devices: int, training_steps_per_epoch: int, anneal_env_steps: int | None = None,
                  programs: ProgramCache | None = None, description: dict[str, Any] | None = None,
-                 compiler_options: dict[str, Any] | None = None):
+                 compiler_options: dict[str, Any] | None = None,
+                 course_schedule: Callable[[jax.Array], dict[str, jax.Array]] | None = None):
         s = settings
         self.processes, self.process_index = jax.process_count(), jax.process_index()
         if (s.batch_size * s.num_minibatches) % num_envs or num_envs % (devices * self.processes):
@@ -163,6 +167,7 @@ class PPOLoop:
         if s.learning_rate_schedule == "linear" and not anneal_env_steps:
             raise ValueError("a linear learning-rate schedule needs anneal_env_steps (the run's planned env steps)")
         self.env, self.settings, self.num_envs, self.devices = env, s, num_envs, devices
+        self.course_schedule = course_schedule
         self.training_steps_per_epoch = int(training_steps_per_epoch)
         self.env_steps_per_epoch = self.training_steps_per_epoch * s.env_steps_per_training_step
         self.obs_size = int(env.observation_size)
@@ -369,6 +374,11 @@ class PPOLoop:
         them in the same order (in learn it rounds differently)."""
         s = self.settings
         key_sgd, key_unroll, new_key = jax.random.split(key, 3)
+        if self.course_schedule is not None:
+            steps = training.env_steps.hi.astype(jnp.float32) * 2.0**32 + training.env_steps.lo.astype(jnp.float32)
+            course = {name: jnp.broadcast_to(value, env_state.info["course"][name].shape)
+                      for name, value in self.course_schedule(steps).items()}
+            env_state = env_state.replace(info={**env_state.info, "course": course})
         policy = self.make_policy((training.normalizer_params, training.params.policy, training.params.value))
 
         def unroll(c, _):

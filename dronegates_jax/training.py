@@ -27,6 +27,7 @@ from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
 from dronegates_jax.checkpoints import Checkpoints, Progress
 from dronegates_jax.compilation import (CPU_COMPILER_OPTIONS, DEFAULT_CACHE, PROGRAM_DIR, CompileSetup,
                                         CompileTimer, compile_setup, compiler_options, enable_compile_cache)
+from dronegates_jax.curriculum import make_curriculum
 from dronegates_jax.epochs import EpochPipeline
 from dronegates_jax.evaluator import (PROBE_EPISODES, collect_evaluation, dispatch_evaluation, evaluate_params,
                                       make_evaluator)
@@ -59,11 +60,16 @@ class TrainResult:
 def make_loop(spec: dict[str, Any], env, num_envs: int, devices: int, training_steps_per_epoch: int,
               anneal_env_steps: int, **kwargs) -> PPOLoop:
     """The PPO loop train() runs for the resolved preset ``spec`` over ``env``
-    (a DroneGatesEnv; vmapped and auto-reset here); ``kwargs`` are PPOLoop's
-    (programs, description, compiler_options)."""
+    (a DroneGatesEnv on the course itself; vmapped, auto-reset and given the
+    preset's curriculum here, which ends, as a linear learning rate does, at
+    ``anneal_env_steps``); ``kwargs`` are PPOLoop's (programs, description,
+    compiler_options)."""
+    curriculum = make_curriculum(spec, env.params, anneal_env_steps)
+    if curriculum is not None:
+        env = DroneGatesEnv(env.params, course_start={curriculum.field: curriculum.start})
     return PPOLoop(wrap_for_training(env, episode_length=env.episode_length), PPOSettings.from_spec(spec),
                    network_factory(spec), num_envs, devices, training_steps_per_epoch,
-                   anneal_env_steps=anneal_env_steps, **kwargs)
+                   anneal_env_steps=anneal_env_steps, course_schedule=curriculum and curriculum.values, **kwargs)
 
 
 def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], None] | None = None,
