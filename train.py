@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Train a PPO policy on the moving-gate course with Brax.
 
-    python train.py --num-envs 1024            # 300k steps, IMM observation, preset fast
+    python train.py --num-envs 1024            # 800k steps, IMM observation, preset fast
     python train.py --preset paper --obs-mode none --out runs/paper-none
     python train.py --scenario intercept --set meas_dropout=0.5 --set learning_rate=6e-4
 
@@ -25,7 +25,7 @@ from pathlib import Path
 from dronegates_jax import distributed
 from dronegates_jax.cli import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
                                 unwritable)
-from dronegates_jax.presets import PRESETS
+from dronegates_jax.presets import DEFAULT_TIMESTEPS, PRESETS
 
 OBS_MODES = ("imm", "cv", "none", "oracle")
 
@@ -34,10 +34,12 @@ def parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                  add_help=False)
     ap.add_argument("--num-envs", type=int, default=1024, help="parallel environments (default 1024)")
-    ap.add_argument("--timesteps", type=int, default=None, help="environment steps (default 300000)")
+    ap.add_argument("--timesteps", type=int, default=None, help=f"environment steps (default {DEFAULT_TIMESTEPS})")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--obs-mode", default="imm", help="imm (default), cv, none or oracle")
-    ap.add_argument("--preset", default="fast", help="fast (default) or paper (Table 2 mapped onto Brax)")
+    ap.add_argument("--preset", default="fast",
+                    help="fast (default: the network alone), residual (the network around hand-written steering "
+                         "at the prediction: opt-in) or paper (Table 2 mapped onto Brax)")
     ap.add_argument("--out", default=None, help="run folder (default runs/<timestamp>)")
     ap.add_argument("--devices", type=int, default=1, help="local devices to train on (default 1)")
     ap.add_argument("--drone-speed-mult", type=float, default=None,
@@ -123,7 +125,7 @@ def main(argv=None) -> int:
         if procs.writer:
             print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
     else:
-        config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or 300_000, seed=args.seed,
+        config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or DEFAULT_TIMESTEPS, seed=args.seed,
                              obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
                              num_epochs=args.epochs, eval_episodes=args.episodes, tensorboard=args.tensorboard,
                              scenario=args.scenario or "paper", overrides=changes, processes=procs.count)

@@ -1,18 +1,22 @@
 """The observation ablation the paper implies: obs modes none / cv / imm /
-oracle, several seeds each, on each scenario, with the default preset and
-with its aim prior off (``aim_gain = 0``: the prior steers at the prediction,
-so it could make a prediction look useful by itself).
+oracle, several seeds each, on each scenario, with the default preset (the
+policy is the network alone) and, on request, the residual preset (the
+network around hand-written steering at the prediction, which could make a
+prediction look useful by itself).
 
-    python benchmarks/ablation.py [--scenarios paper intercept] [--variants default no-aim]
+    python benchmarks/ablation.py [--scenarios paper intercept] [--variants default residual]
                                   [--modes none cv imm oracle] [--seeds 0 1 2 3 4] [--gate-mults 1]
 
-Each cell trains `train.py --num-envs 1024 --scenario S` (300k steps, preset
-fast) with that observation mode, trained and evaluated at that multiple of
-the scenario's gate speed, and reports the success rate on 1,024 fresh
-episodes (mean +- std over seeds) and steps-to-90 %: the env steps at the
-first epoch-end whose 128-episode evaluation reached 90 % success (None if it
-never did). The arms of one table differ only in the observation mode.
-Saves benchmarks/results/ablation.json and prints Markdown tables.
+Each cell trains `train.py --num-envs 1024 --scenario S` (the default steps
+and preset) with that observation mode, trained and evaluated at that
+multiple of the scenario's gate speed, and reports the success rate on 1,024
+fresh episodes (mean +- std over seeds) and steps-to-90 %: the env steps at
+the first epoch-end whose 128-episode evaluation reached 90 % success (None
+if it never did). The arms of one table differ only in the observation mode.
+Beside them, the scripted flyer (scripted.steer_to_prediction: it steers at
+the observation's prediction) on the same course, 1,024 fresh episodes per
+mode that has a prediction. Saves benchmarks/results/ablation.json and
+prints Markdown tables.
 """
 
 from __future__ import annotations
@@ -31,7 +35,27 @@ sys.path.insert(0, str(ROOT))
 from benchmarks._common import machine, save_json, train_process  # noqa: E402
 
 
-VARIANTS = {"default": [], "no-aim": ["--set", "aim_gain=0"]}
+VARIANTS = {"default": [], "residual": ["--preset", "residual"]}
+SCRIPTED_EPISODES = 1024
+
+
+def scripted_cell(scenario: str, mode: str, gate_mult: float) -> dict:
+    """The scripted flyer on the course a default run of that cell trains on."""
+    import jax
+
+    import dronegates_jax as dg
+    from dronegates_jax.scripted import steer_to_prediction
+    from dronegates_jax.training import TrainConfig
+
+    config = TrainConfig(scenario=scenario, obs_mode=mode)
+    params = config.env_params(config.resolved())
+    if gate_mult != 1.0:
+        params = params.replace(gate_speed_mult=params.gate_speed_mult * gate_mult)
+    s = dg.evaluate(jax.tree_util.Partial(steer_to_prediction, params=params), params, jax.random.PRNGKey(10_000),
+                    SCRIPTED_EPISODES)
+    return {"scenario": scenario, "obs_mode": mode, "gate_speed_mult": gate_mult, "episodes": SCRIPTED_EPISODES,
+            "success_rate": s["success_rate"], "reward_per_action": s["reward_per_action"],
+            "mean_episode_length": s["mean_episode_length"]}
 
 
 def run_cell(scenario: str, variant: str, mode: str, seed: int, gate_mult: float, work: Path,
@@ -66,13 +90,16 @@ def table(cells: list[dict], modes, mults) -> str:
     return "\n".join(lines)
 
 
-def tables(cells: list[dict], modes, mults) -> str:
+def tables(cells: list[dict], scripted: list[dict], modes, mults) -> str:
     out = []
     for sc in dict.fromkeys(c["scenario"] for c in cells):
         for var in dict.fromkeys(c["variant"] for c in cells if c["scenario"] == sc):
             sel = [c for c in cells if c["scenario"] == sc and c["variant"] == var]
-            out.append(f"\n{sc}, {var} preset ({'aim_gain = 0' if var == 'no-aim' else 'fast'}):\n")
+            out.append(f"\n{sc}, {'preset fast (the network alone)' if var == 'default' else 'preset residual'}:\n")
             out.append(table(sel, [m for m in modes if any(c["obs_mode"] == m for c in sel)], mults))
+        for c in (c for c in scripted if c["scenario"] == sc):
+            out.append(f"| scripted flyer, obs {c['obs_mode']} (x{c['gate_speed_mult']:g}) | "
+                       f"{100 * c['success_rate']:.1f} % | reward per action {c['reward_per_action']:.3f} |")
     return "\n".join(out)
 
 
@@ -87,7 +114,7 @@ def main(argv=None) -> None:
     ap.add_argument("--cache", default=None, help="compilation cache (default: the trainer's)")
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="ablation-"))
-    cells = []
+    cells, scripted = [], []
     t0 = time.perf_counter()
     for sc in args.scenarios:
         for var in args.variants:
@@ -97,10 +124,15 @@ def main(argv=None) -> None:
                         c = run_cell(sc, var, mode, seed, m, work, args.cache)
                         cells.append(c)
                         print(json.dumps(c), flush=True)
-    md = tables(cells, args.modes, args.gate_mults)
+    for sc in args.scenarios:  # in this process, after the training processes: JAX starts here only now
+        for m in args.gate_mults:
+            for mode in (mode for mode in args.modes if mode != "none"):
+                scripted.append(scripted_cell(sc, mode, m))
+                print(json.dumps(scripted[-1]), flush=True)
+    md = tables(cells, scripted, args.modes, args.gate_mults)
     print(md)
     path = save_json("ablation", {"benchmark": "ablation", "command": "python benchmarks/ablation.py "
-                                  + " ".join(argv or sys.argv[1:]), "machine": machine(), "cells": cells,
+                                  + " ".join(argv or sys.argv[1:]), "machine": machine(), "cells": cells, "scripted": scripted,
                                   "seconds": round(time.perf_counter() - t0, 1), "table_markdown": md})
     print(f"saved {path}")
 

@@ -7,7 +7,8 @@ and warm, and throughput / memory against the number of envs.
 Every run is `python train.py ...` in a subprocess (so wall time is the whole
 process, and peak memory is that process's), with its summary.json read back.
 - seeds: `train.py --num-envs 1024 --seed S` for S in --seeds; success_rate on
-  1,024 fresh episodes; mean and std over seeds.
+  1,024 fresh episodes; mean and std over seeds; each run's preset settings
+  that steer by hand (aim_gain, forward_bias: 0 by default) recorded beside it.
 - timing: the same command with an empty compilation cache (cold, --cold-runs
   times, each its own empty cache), then again on the cache the first filled
   (warm, --warm-runs times): medians, min and max, and whether every run wrote
@@ -35,6 +36,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks._common import RESULTS, describe, machine, point_mass_process, save_json, steady_sps, train_process  # noqa: E402
+
+
+def hand_steering(run: Path) -> dict:
+    """What of a run's policy is not the network's (config.json's spec): all 0 for the default."""
+    from dronegates_jax.io import read_json
+
+    spec = read_json(run / "config.json")["spec"]
+    return {k: spec.get(k, 0.0) for k in ("aim_gain", "forward_bias")}
 
 
 def main(argv=None) -> None:
@@ -82,10 +91,9 @@ def main(argv=None) -> None:
             "same_policy": len({(work / f"{n}/policy.msgpack").read_bytes()
                                 for n in [f"cold{i}" for i in range(len(colds))] +
                                 [f"warm{i}" for i in range(len(warms))]}) == 1,
-            "goal": "warm <= 10 s, cold <= 20 s (medians)",
             "point_mass_ppo_process_s": {"before": ref_before, "after": ref_after, "mean": ref},
             "success_rate": statistics.median(r["summary"]["success_rate"] for r in colds + warms),
-            "ratio_goal": "cold <= 1.3 x, warm <= 0.66 x the point-mass PPO run, with the same success"}
+            "ratio_goal": "cold <= 1.0 x, warm <= 0.5 x the point-mass PPO run (medians)"}
         t = out["timing"]
         t["cold_ratio_to_point_mass_ppo"] = round(t["cold_process_s"]["median"] / ref, 3)
         t["warm_ratio_to_point_mass_ppo"] = round(t["warm_process_s"]["median"] / ref, 3)
@@ -105,12 +113,12 @@ def main(argv=None) -> None:
                          "mean_episode_length": s["mean_episode_length"], "episodes": s["episodes"],
                          "ended_missed_gate": s["ended_missed_gate"], "ended_boundary": s["ended_boundary"],
                          "ended_timeout": s["ended_timeout"], "env_steps": s["env_steps"],
-                         "process_wall_s": r["process_wall_s"]})
+                         "process_wall_s": r["process_wall_s"], "hand_steering": hand_steering(work / f"seed{seed}")})
             print(f"seed {seed}: success {100 * s['success_rate']:.1f} % ({s['episodes']} episodes), "
                   f"{r['process_wall_s']:.1f} s", flush=True)
         rates = [r["success_rate"] for r in runs]
         out["seeds"] = {"runs": runs, "success_mean": statistics.mean(rates),
-                        "success_std": statistics.pstdev(rates), "goal": "mean >= 0.95 (paper: 0.87 +- 0.031)"}
+                        "success_std": statistics.pstdev(rates), "goal": "mean >= 0.97, std <= 0.02, the policy the network alone (paper: 0.87 +- 0.031)"}
         print(f"success over {len(rates)} seeds: {100 * statistics.mean(rates):.1f} +- "
               f"{100 * statistics.pstdev(rates):.1f} %", flush=True)
     if "scaling" in args.parts:

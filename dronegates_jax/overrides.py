@@ -95,7 +95,7 @@ def _claim(key: str, fields: dict, settings: dict, preset: str | None) -> tuple[
         return (ENV if in_env else PRESET), key
     others = [name for name, p in PRESETS.items() if name != preset and key in p]
     if others:
-        where = (f"a setting of the {' and '.join(others)} preset, not of {preset}" if preset else
+        where = (f"a setting of the {' and '.join(others)} preset{'s' * (len(others) > 1)}, not of {preset}" if preset else
                  "a training setting (train.py --set); eval.py's --set takes EnvParams fields")
         raise SettingError(f"--set {key}: {where}")
     raise _unknown(key, key, {**fields, **settings}, "an EnvParams field" + (

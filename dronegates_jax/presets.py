@@ -23,25 +23,46 @@ PAPER = dict(
     rollout_transitions=2048, minibatch_transitions=64, reward_scaling=1.0, normalize_observations=False,
     learning_rate_schedule="constant",
     hidden=(64, 64), activation="tanh", distribution="normal", init="sb3", forward_bias=0.0, aim_gain=0.0,
+    curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
     env={},
 )
-# The default: what reached the highest success in 300k steps on this
-# machine (benchmarks/bench_train.py). Beyond the paper: a timeout is a
-# failure (-100, terminal, the elapsed-time fraction is in the observation),
-# potential-based lateral shaping (c = 2 per m, policy-invariant), Brax's
-# running observation normalisation, 8 minibatches of num_envs/8 envs x 5
-# steps, 5 passes, the learning rate falling linearly from 1e-3 to 0 over the
-# run, and a residual policy around steering at the predicted crossing point
-# in space (proportional lateral steering) and in time (the x action starting
-# at the observation's pace) (aim_gain, networks.py); the pace replaced the
-# earlier forward bias of the x mean (0.55: 94.5 % against 97.7 % without it,
-# seed 0). See README, "Making the course learnable".
+# The default: the policy is the network alone (no steering prior, no forward
+# bias: ``aim_gain = forward_bias = 0``), trained with the settings that
+# reached the highest success on this machine within the time of one Brax
+# point-mass run (benchmarks/bench_train.py). Beyond the paper: a timeout is a
+# failure (-100, terminal; the elapsed-time fraction is in the observation),
+# potential-based lateral shaping (c = 2 per m, its gamma the discount's, so
+# it leaves the optimal policy as it was), Brax's running observation
+# normalisation, 8 minibatches of num_envs/8 envs x 5 steps, 5 passes, a
+# discount of 0.995 (an episode is ~65 steps: the gates' reward and the
+# failure penalties reach its first steps), 32x32 tanh networks (as good as
+# 64x64 here at a third of the update's cost) and the learning rate falling
+# linearly from 2e-3 to 0 over the run. A curriculum over the course is
+# available (curriculum.py) and off. See README, "Training recipe".
 FAST = dict(
+    learning_rate=2e-3, discounting=0.995, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
+    normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
+    unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
+    learning_rate_schedule="linear",
+    hidden=(32, 32), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.0, aim_gain=0.0,
+    curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
+    env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.995),
+)
+# Opt-in: a residual policy around hand-written steering, named as such. The
+# network's output is added to steering at the predicted crossing point in
+# space (lateral pre-squash means = 20 x the crossing offset) and in time (the
+# x mean starts at the observation's pace) (aim_gain, networks.py); otherwise
+# the settings that reached the highest success in 300k steps with that prior.
+RESIDUAL = dict(
     learning_rate=1e-3, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
     normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
     unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
     learning_rate_schedule="linear",
     hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.0, aim_gain=20.0,
+    curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
     env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.99),
 )
-PRESETS = {"paper": PAPER, "fast": FAST}
+PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
+DEFAULT_TIMESTEPS = 800_000
+"""A run's env steps unless it asks for others (train.py --timesteps): the
+default preset's budget, which fits the time goal of benchmarks/bench_train.py."""

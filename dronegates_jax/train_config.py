@@ -10,10 +10,11 @@ import dataclasses
 from typing import Any
 
 from dronegates_jax.course import build_course
+from dronegates_jax.curriculum import check_curriculum_spec
 from dronegates_jax.networks import check_network_spec
 from dronegates_jax.params import OBS_MODES, EnvParams
 from dronegates_jax.ppo_loop import PPOSettings
-from dronegates_jax.presets import PRESETS
+from dronegates_jax.presets import DEFAULT_TIMESTEPS, PRESETS
 from dronegates_jax.scenarios import SCENARIOS
 
 
@@ -33,7 +34,7 @@ class TrainConfig:
     episodes and snapshots. Stored in config.json as ``train``."""
 
     num_envs: int = 1024
-    timesteps: int = 300_000
+    timesteps: int = DEFAULT_TIMESTEPS
     seed: int = 0
     obs_mode: str = "imm"
     preset: str = "fast"
@@ -113,6 +114,7 @@ class TrainConfig:
         try:
             PPOSettings.from_spec(p)  # the PPO settings check themselves
             check_network_spec(p)
+            check_curriculum_spec(p, self.env_params(p))
         except (TypeError, ValueError) as err:
             raise ConfigError(str(err)) from None
         return p

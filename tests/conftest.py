@@ -51,8 +51,10 @@ jit_step = jax.jit(dg.step)
 jit_reset_batch = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))
 
 # The shared trained run: small, but enough to learn (tests/test_training.py
-# checks it beats the untrained policy by a margin).
-SMALL = dict(num_envs=256, timesteps=100_000, seed=0, eval_episodes=512, num_epochs=4)
+# checks it beats the untrained policy by a margin): the residual preset, whose
+# steering prior makes 100k steps on 256 envs enough; the default preset's
+# learning is checked at full size (test_default_training_flies_the_course).
+SMALL = dict(num_envs=256, timesteps=100_000, seed=0, eval_episodes=512, num_epochs=4, preset="residual")
 
 
 def pytest_unconfigure(config):

@@ -13,8 +13,32 @@ from dronegates_jax.run_folder import params_template
 from dronegates_jax.training import TrainConfig
 
 
-def test_aim_prior_adds_gain_times_offset_to_the_lateral_means():
+def test_default_policy_is_the_network_alone():
+    """The default preset's policy is Brax's PPO network and nothing else: its
+    deterministic action equals that of a network built by Brax directly, on
+    observations where a steering prior would move it (crossing offsets, pace)."""
+    from dronegates_jax._brax import quiet_stdout
+    with quiet_stdout():
+        from brax.training.acme import running_statistics
+        from brax.training.agents.ppo import networks as ppo_networks
     spec = TrainConfig().resolved()
+    assert spec["aim_gain"] == 0.0 and spec["forward_bias"] == 0.0
+    nets = ppo_networks.make_ppo_networks(dg.OBS_SIZE, 3, policy_hidden_layer_sizes=(64, 64),
+                                          value_hidden_layer_sizes=(64, 64), activation=jax.nn.tanh,
+                                          distribution_type="tanh_normal",
+                                          preprocess_observations_fn=running_statistics.normalize)
+    params = params_template(spec, seed=3)
+    obs = jax.random.uniform(jax.random.PRNGKey(0), (64, dg.OBS_SIZE), minval=-0.5, maxval=0.5)
+    brax_action, _ = ppo_networks.make_inference_fn(nets)(params, deterministic=True)(obs, jax.random.PRNGKey(0))
+    ours = jax.jit(make_apply_fn(spec))(params, obs)
+    np.testing.assert_allclose(np.asarray(ours), np.clip(np.asarray(brax_action), -1, 1), atol=1e-6)
+    # and a prior would show: the residual preset's network differs on the same parameters
+    residual = jax.jit(make_apply_fn(TrainConfig(preset="residual").resolved()))(params, obs)
+    assert np.abs(np.asarray(residual) - np.asarray(ours)).max() > 0.1
+
+
+def test_aim_prior_adds_gain_times_offset_to_the_lateral_means():
+    spec = TrainConfig(preset="residual").resolved()
     assert spec["aim_gain"] == 20.0
     plain = {**spec, "aim_gain": 0.0}
     params = params_template(spec, seed=3)
@@ -30,8 +54,8 @@ def test_aim_prior_adds_gain_times_offset_to_the_lateral_means():
     np.testing.assert_allclose(with_aim[:, 0] - without[:, 0], np.arctanh(pace), atol=2e-4)
 
 
-def test_untrained_policy_steers_at_the_predicted_crossing_point():
-    spec = TrainConfig().resolved()
+def test_untrained_residual_policy_steers_at_the_predicted_crossing_point():
+    spec = TrainConfig(preset="residual").resolved()
     apply = jax.jit(make_apply_fn(spec))
     params = params_template(spec, seed=0)
     obs = jnp.zeros((2, dg.OBS_SIZE)).at[0, 13].set(0.4).at[1, 13].set(-0.4)  # gate 1 m to +y / -y
@@ -69,7 +93,7 @@ class _Reads(dict):
 def test_the_apply_function_is_shared_by_specs_of_one_network_only():
     from dronegates_jax import networks
 
-    for preset in ("fast", "paper"):
+    for preset in ("fast", "residual", "paper"):
         spec = _Reads(TrainConfig(preset=preset).resolved())
         apply = networks._build_apply_fn(spec)
         params = params_template(dict(spec))
@@ -79,6 +103,6 @@ def test_the_apply_function_is_shared_by_specs_of_one_network_only():
     spec = TrainConfig().resolved()
     assert make_apply_fn(spec) is make_apply_fn(dict(spec, learning_rate=1.0, batch_size=8, num_envs=16))
     changed = dict(hidden=(8, 8), activation="relu", distribution="normal", init="sb3", forward_bias=0.5,
-                   aim_gain=0.0, normalize_observations=False)
+                   aim_gain=5.0, normalize_observations=False)
     assert set(changed) == set(networks.NETWORK_KEYS)
     assert len({id(make_apply_fn(dict(spec, **{k: v}))) for k, v in changed.items()} | {id(make_apply_fn(spec))}) == 8

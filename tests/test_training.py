@@ -301,7 +301,7 @@ def run_cli(*args, cwd=ROOT, script="train.py"):
     (["--set", "learning_rate=-1"], "learning_rate must be > 0"),
     (["--set", "num_updates_per_batch=2.5"], "takes a whole number"),
     (["--set", "obs_mode=cv"], "obs_mode is set by --obs-mode"),
-    (["--preset", "paper", "--set", "unroll_length=4"], "a setting of the fast preset, not of paper"),
+    (["--preset", "paper", "--set", "unroll_length=4"], "a setting of the fast and residual presets, not of paper"),
     (["--gate-speed-mult", "2", "--set", "gate_speed_mult=3"], "give it once"),
     (["--resume", "runs/none", "--set", "dt=2"], "--resume keeps the run's own course and settings; drop --set"),
 ])
@@ -462,7 +462,8 @@ def test_train_cli_resume_errors(tmp_path, trained, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_default_training_flies_the_course(tmp_path):
-    """The README's main job (train.py on defaults: 300k steps, 1,024 envs, IMM),
+    """The README's main job (train.py on defaults: preset fast, the network
+    alone, 800k steps, 1,024 envs, IMM),
     checked through load_run and the core reset/step in a plain loop over steps,
     not through evaluation.py."""
     out = tmp_path / "run"
