@@ -344,7 +344,7 @@ def test_eval_cli_bad_run_folders(tmp_path, case, needle, capsys, eval_main):
         line = one_error_line(capsys, lambda: eval_main("--runs-dir", tmp_path / "runs"))
         assert needle in line, line
         return
-    make_run(run, hidden=(32, 32) if case == "wrong_shapes" else None)
+    make_run(run, hidden=(16, 16) if case == "wrong_shapes" else None)  # the default network is 32x32
     if case == "missing_params":
         (run / "policy.msgpack").unlink()
     if case == "corrupt_params":

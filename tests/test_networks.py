@@ -23,8 +23,9 @@ def test_default_policy_is_the_network_alone():
         from brax.training.agents.ppo import networks as ppo_networks
     spec = TrainConfig().resolved()
     assert spec["aim_gain"] == 0.0 and spec["forward_bias"] == 0.0
-    nets = ppo_networks.make_ppo_networks(dg.OBS_SIZE, 3, policy_hidden_layer_sizes=(64, 64),
-                                          value_hidden_layer_sizes=(64, 64), activation=jax.nn.tanh,
+    assert tuple(spec["hidden"]) == (32, 32) and spec["activation"] == "tanh"
+    nets = ppo_networks.make_ppo_networks(dg.OBS_SIZE, 3, policy_hidden_layer_sizes=(32, 32),
+                                          value_hidden_layer_sizes=(32, 32), activation=jax.nn.tanh,
                                           distribution_type="tanh_normal",
                                           preprocess_observations_fn=running_statistics.normalize)
     params = params_template(spec, seed=3)
@@ -33,7 +34,8 @@ def test_default_policy_is_the_network_alone():
     ours = jax.jit(make_apply_fn(spec))(params, obs)
     np.testing.assert_allclose(np.asarray(ours), np.clip(np.asarray(brax_action), -1, 1), atol=1e-6)
     # and a prior would show: the residual preset's network differs on the same parameters
-    residual = jax.jit(make_apply_fn(TrainConfig(preset="residual").resolved()))(params, obs)
+    residual_spec = dict(TrainConfig(preset="residual").resolved(), hidden=spec["hidden"])  # the prior, on these params
+    residual = jax.jit(make_apply_fn(residual_spec))(params, obs)
     assert np.abs(np.asarray(residual) - np.asarray(ours)).max() > 0.1
 
 
