@@ -13,6 +13,7 @@ from dronegates_jax import gates as gates_lib
 from dronegates_jax import imm
 from dronegates_jax.geometry import is_inside_boundaries
 
+import oracles
 from conftest import hand_state, jit_reset, jit_reset_batch, jit_step, static_params, tree_allclose
 
 FWD = np.array([1.0, 0.0, 0.0], np.float32)  # NumPy: importing a test module starts no JAX backend
@@ -191,11 +192,11 @@ def test_oracle_prediction_is_exact():
     obs, s = jit_reset(jax.random.PRNGKey(2), p)
     _, s, r, d, info = step_once(s, [0.5, 0.0, 0.0], p)
     assert float(info["pred_error"]) < 1e-5
-    # ...and the truth it is compared to really is k steps on: step the course k times.
+    # ...and the truth it is compared to really is k steps on: gate 0 stepped k
+    # times by the reference law of its pattern (tests/oracles.py, not gates.step).
     k = int(info["horizon"])
-    g = s.gates
-    for _ in range(k):
-        g = gates_lib.step(g, p)
+    truth = oracles.gate_after(oracles.gate_dict(jax.device_get(s.gates), 0), k, p)
+    g = s.gates.replace(pos=s.gates.pos.at[0].set(jnp.asarray(truth, jnp.float32)))
     np.testing.assert_allclose(g.pos[0], env_lib._crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
     # ...and the observation carries it: the predicted centre's slots are that position
     obs = observation_after(s, p)
@@ -642,10 +643,13 @@ def test_paper_horizon_predictions_come_from_the_filter_of_the_mode():
         jp = env_lib._as_jax(p)
         pred, _, k = env_lib._crossing_prediction(s, jp)
         assert float(k) == float(env_lib.paper_horizon(s, jp)) > 0
-        lo, hi = gates_lib.bounds(jp)
-        expect = (gates_lib.fold(imm.predict(s.filt, k, env_lib.filter_config(jp)), lo, hi) if mode != "none"
-                  else s.meas)
-        np.testing.assert_allclose(np.asarray(pred), np.asarray(expect), atol=1e-6)
+        # the expected centre from the references (tests/oracles.py): the NumPy IMM
+        # look-ahead, folded by bouncing wall by wall (not gates.fold / imm.predict)
+        lo, hi = oracles.gate_bounds(p)
+        h = jax.device_get(s)
+        expect = (oracles.fold2(oracles.IMMPath(h.filt.means, h.filt.mode_probs, p)(int(k)), lo, hi)
+                  if mode != "none" else s.meas)
+        np.testing.assert_allclose(np.asarray(pred), np.asarray(expect), atol=1e-5)  # float32 against float64
         preds[mode] = np.asarray(pred)
     assert not np.allclose(preds["cv"], preds["none"], atol=1e-4)
 
