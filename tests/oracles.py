@@ -37,6 +37,8 @@ def gate_bounds(params):
 def bounce_fold(p: float, lo: float, hi: float) -> float:
     """Where a gate that starts at ``lo`` and travels ``p - lo`` along the axis
     ends up, bounced elastically between the walls lo and hi, wall by wall."""
+    if not math.isfinite(p):
+        raise ValueError(f"cannot fold {p}")
     x, remaining = lo, abs(p - lo)
     direction = 1.0 if p >= lo else -1.0
     while True:
@@ -196,7 +198,9 @@ class IMMPath:
                 continue
             self.rows.append(sum(self.mu[j] * self.x[j][:2] for j in range(M)))
             cbar = np.array([sum(T[i, j] * self.mu[i] for i in range(M)) for j in range(M)])
-            mixed = [sum(T[i, j] * self.mu[i] / cbar[j] * self.x[i] for i in range(M)) for j in range(M)]
+            # a model no probability flows into keeps its mean (its weight is 0)
+            mixed = [sum(T[i, j] * self.mu[i] / cbar[j] * self.x[i] for i in range(M)) if cbar[j] > 0 else self.x[j]
+                     for j in range(M)]
             self.x = [self.F[j] @ mixed[j] for j in range(M)]
             self.mu = cbar  # as filterpy: not renormalised (a row of a float32 transition sums to 1 +- 1e-5)
         return self.rows[int(k)]
@@ -253,7 +257,7 @@ def crossing_time(centre_at, pos, gates_passed, params, tol=2e-4):
         return reach[0], ks | {reach[0]}
     best = min(ex.values())
     k = min(j for j, e in ex.items() if e == best)
-    return k, ks | {j for j, e in ex.items() if e - best < tol}
+    return k, {k} | ks | {j for j, e in ex.items() if e - best < tol}
 
 
 def paper_horizon(pos, meas, gates_passed, steps, path_length, params) -> float:

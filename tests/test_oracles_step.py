@@ -10,27 +10,31 @@ Where float32 may pick another k than the float64 reference (an excess
 within 2e-4 steps of 0, or of the least), any of those k is accepted, and the
 rest of the observation is checked at the k the step chose."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from filterpy.kalman import IMMEstimator, KalmanFilter
-from hypothesis import example, given, settings
+from hypothesis import Phase, example, given, settings
 from hypothesis import strategies as st
 
 import dronegates_jax as dg
-from dronegates_jax import imm
 
 import oracles as orc
-from conftest import hand_state, jit_reset, jit_step, static_params
+from conftest import hand_state, jit_reset, jit_step
 
 G = 3
+# DRONEGATES_TESTS_NO_SHRINK=1 (mutation runs): report a failing example as found, without shrinking it
+PHASES = (tuple(p for p in Phase if p is not Phase.shrink) if os.environ.get("DRONEGATES_TESTS_NO_SHRINK")
+          else tuple(Phase))
 
 
 # --- the references of one state's observation ------------------------------------------------
 
 
-def expected_view(h, p, k_jax=None):
+def expected_view(h, p, k_jax=None, tol=2e-4):
     """(k, ks, pred, truth) the reference gives for host state h: the crossing
     time, every k float32 may pick, the predicted and the true centre at k_jax
     (or at k)."""
@@ -50,7 +54,7 @@ def expected_view(h, p, k_jax=None):
         k = orc.paper_horizon(pos, h.meas, gp, int(h.steps), float(h.path_length), p)
         ks = {k}
     else:
-        k, ks = orc.crossing_time(centre_at, pos, gp, p)
+        k, ks = orc.crossing_time(centre_at, pos, gp, p, tol)
     kk = k if k_jax is None else k_jax
     pred, truth = centre_at(kk), truth_at(kk)
     if gp >= G:
@@ -71,8 +75,8 @@ class Roller:
         return self.centres[int(k)]
 
 
-def check_observation(obs, h, p, k_jax, atol=5e-5):
-    k, ks, pred, truth = expected_view(h, p, k_jax)
+def check_observation(obs, h, p, k_jax, atol=5e-5, tol=2e-4):
+    k, ks, pred, truth = expected_view(h, p, k_jax, tol)
     assert k_jax in ks, (k_jax, k, sorted(ks))
     want = orc.observation(h.pos, h.meas, h.meas_vel, int(h.gates_passed), int(h.steps),
                            float(h.path_length), pred, k_jax, p)
@@ -165,7 +169,7 @@ def test_every_step_of_a_rollout_matches_the_references(name):
     assert seen["passed"] >= 1 and seen["frozen"] >= 1 and outcome in seen["outcomes"], seen  # exercised
 
 
-@settings(max_examples=60, deadline=None, derandomize=True)
+@settings(max_examples=60, deadline=None, derandomize=True, phases=PHASES)
 @given(dx=st.one_of(st.sampled_from([0.0, 1e-3, 0.15]), st.floats(0.0, 0.5)), y=st.floats(0.0, 5.0),
        z=st.floats(0.0, 3.0), gy=st.floats(0.5, 4.5), gz=st.floats(0.5, 2.5),
        unit=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)), action=st.tuples(*[st.floats(-1.5, 1.5)] * 3),
@@ -211,7 +215,7 @@ coord_y = st.one_of(st.sampled_from([0.5, 4.5, 2.5]), st.floats(0.5, 4.5))
 coord_z = st.one_of(st.sampled_from([0.5, 2.5, 1.5]), st.floats(0.5, 2.5))
 
 
-@settings(max_examples=40, deadline=None, derandomize=True)
+@settings(max_examples=40, deadline=None, derandomize=True, phases=PHASES)
 @given(x=st.one_of(st.sampled_from([0.0, 3.4, 3.5]), st.floats(0.0, 3.5)), dy=st.floats(-5.0, 5.0),
        dz=st.floats(-3.0, 3.0), cy=coord_y, cz=coord_z, vel=st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3)),
        acc=st.tuples(st.floats(-0.01, 0.01), st.floats(-0.01, 0.01)), ca=st.floats(0.0, 1.0),
@@ -247,6 +251,42 @@ def test_crossing_time_and_observation_of_any_prediction(x, dy, dz, cy, cz, vel,
     if bool(h1.done):
         return  # hovering on a wall point is inside; nothing to predict after an end
     check_observation(obs, h1, p, float(info["horizon"]))
+
+
+EIGHTHS = st.integers(0, 40).map(lambda n: n / 8)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True, phases=PHASES)
+@given(x=st.integers(0, 28).map(lambda n: n / 8), y=EIGHTHS, z=st.integers(0, 24).map(lambda n: n / 8),
+       cy=st.integers(4, 36).map(lambda n: n / 8), cz=st.integers(4, 20).map(lambda n: n / 8),
+       cap=st.sampled_from([3.0, 10.0, 24.0, 100.0]), gp=st.sampled_from([0, 0, 1, 3]))
+@example(x=3.0, y=2.5, z=1.5, cy=2.5, cz=1.5, cap=100.0, gp=0)   # x alone: 4 steps exactly
+@example(x=3.0, y=0.5, z=1.5, cy=2.5, cz=1.5, cap=100.0, gp=0)   # y alone: 16 steps exactly
+@example(x=0.0, y=0.5, z=1.5, cy=2.5, cz=1.5, cap=24.0, gp=0)    # x's 28 steps past the cap of 24
+def test_crossing_time_exactly_at_a_whole_number_of_steps(x, y, z, cy, cz, cap, gp):
+    # Speeds and distances in eighths of a metre: every excess is a whole
+    # number of steps in float32 too, so a k that just reaches counts (no
+    # tolerance here). A filter of one model in force (identity transition,
+    # mode probabilities 1, 0) holding a centre at rest: its path is that centre
+    # exactly; the step's k and the intercept over that path against the loop.
+    from dronegates_jax import env as env_lib
+
+    p = dg.EnvParams(v_max=(0.125, 0.125, 0.125), meas_dropout=0.99999, max_horizon=cap,
+                     imm_transition=((1.0, 0.0), (0.0, 1.0)), pattern_probs=(1.0, 0.0, 0.0, 0.0, 0.0))
+    xs = [x, 4.0 + x / 2, 6.0 + x / 4, 8.0][gp]
+    s = hand_state(p, (xs, y, z), gates_passed=gp)
+    means = np.zeros((2, 6), np.float32)
+    means[:, :2] = [cy, cz]
+    s = s.replace(filt=s.filt.replace(means=jnp.asarray(means), mode_probs=jnp.asarray([1.0, 0.0], jnp.float32)),
+                  meas=jnp.asarray([cy, cz], jnp.float32))
+    obs, s1, _, _, info = jit_step(jax.random.PRNGKey(0), s, jnp.zeros(3, jnp.float32), p)
+    h1 = jax.device_get(s1)
+    np.testing.assert_array_equal(h1.filt.means[0, :2], [cy, cz])  # predicted only, at rest
+    k, _ = orc.crossing_time(lambda j: (cy, cz), h1.pos, gp, p, tol=0.0)
+    assert float(info["horizon"]) == k
+    check_observation(obs, h1, p, k, tol=0.0)
+    path = jnp.broadcast_to(jnp.asarray([cy, cz], jnp.float32), (orc.K_GRID, 2))
+    assert float(jax.jit(env_lib.intercept)(path, s1, p)) == k
 
 
 def test_intercept_over_a_given_path_is_the_loop_over_k():
