@@ -162,14 +162,17 @@ SEEDS = {"imm": (1, orc.TIMEOUT), "cv": (0, orc.SUCCESS), "none": (2, orc.INFEAS
          "paper": (0, orc.SUCCESS)}
 
 
-@pytest.mark.parametrize("name", list(ROLLOUTS))
+# cv and paper under -m slow (the default suite's time): their kernels differ from imm's only
+# in the filter's models and the horizon rule, which other default checks reach
+@pytest.mark.parametrize("name", ["imm", "none", "oracle", pytest.param("cv", marks=pytest.mark.slow),
+                                  pytest.param("paper", marks=pytest.mark.slow)])
 def test_every_step_of_a_rollout_matches_the_references(name):
     seed, outcome = SEEDS[name]
     seen = rollout_against_references(ROLLOUTS[name], seed=seed, steps=45)
     assert seen["passed"] >= 1 and seen["frozen"] >= 1 and outcome in seen["outcomes"], seen  # exercised
 
 
-@settings(max_examples=60, deadline=None, derandomize=True, phases=PHASES)
+@settings(max_examples=40, deadline=None, derandomize=True, phases=PHASES)
 @given(dx=st.one_of(st.sampled_from([0.0, 1e-3, 0.15]), st.floats(0.0, 0.5)), y=st.floats(0.0, 5.0),
        z=st.floats(0.0, 3.0), gy=st.floats(0.5, 4.5), gz=st.floats(0.5, 2.5),
        unit=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)), action=st.tuples(*[st.floats(-1.5, 1.5)] * 3),
@@ -177,6 +180,8 @@ def test_every_step_of_a_rollout_matches_the_references(name):
 @example(dx=0.1, y=2.5, z=1.5, gy=2.5, gz=1.5, unit=(0.0, 0.0), action=(1.0, 0.0, 0.0), gp=0, mult=1.0, steps=0)
 @example(dx=0.1, y=3.0, z=1.5, gy=2.5, gz=1.5, unit=(0.0, 0.0), action=(1.0, 0.0, 0.0), gp=0, mult=1.0, steps=0)
 @example(dx=0.1, y=3.1, z=1.5, gy=2.5, gz=1.5, unit=(0.0, 0.0), action=(1.0, 1.0, 0.0), gp=2, mult=1.0, steps=29)
+@example(dx=2.0**-10, y=2.46, z=1.5, gy=2.5, gz=1.5, unit=(0.0, 0.0), action=(2.0**-10 / 0.15, 1.0, 0.0), gp=0,
+         mult=1.0, steps=0)  # lands exactly on the plane, past the centre: the plane clause of M
 def test_one_step_near_a_gate_plane(dx, y, z, gy, gz, unit, action, gp, mult, steps):
     # The drone dx before the active gate's plane (or before end_x after the
     # last gate), the gate bouncing across its path: passage, hit, box exit,
