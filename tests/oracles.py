@@ -337,6 +337,15 @@ class PathRecord:
     def add(self, vel):
         self.vels.append(f64(vel))
 
+    def stats(self, dt) -> tuple[float, float]:
+        """(peak |acceleration| m/s^2, RMS |jerk| m/s^3) of the path so far."""
+        v = np.array(self.vels)
+        acc = np.diff(v, axis=0) / dt
+        if len(acc) == 0:
+            return 0.0, 0.0
+        jerk = np.diff(np.vstack([np.zeros(3), acc]), axis=0) / dt
+        return float(np.linalg.norm(acc, axis=1).max()), math.sqrt(np.sum(jerk**2) / len(acc))
+
     def feasible(self, params, dt) -> bool:
         v = np.array(self.vels)
         acc = np.diff(v, axis=0) / dt

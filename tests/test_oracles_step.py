@@ -132,6 +132,8 @@ def rollout_against_references(p, seed, steps):
             assert bool(info[name]) == out[name], name
         assert bool(done) == bool(h1.done) == out["done"] and bool(info["terminated"]) == out["terminated"]
         assert int(h1.steps) == int(h.steps) + 1
+        peak, rms = record.stats(float(p.dt))  # the trajectory analysis
+        assert abs(float(info["peak_accel"]) - peak) <= 1e-4 and abs(float(info["rms_jerk"]) - rms) <= 1e-4
         for name, v in out["terms"].items():
             assert abs(float(info[name]) - v) <= 1e-5, (name, float(info[name]), v)
         assert abs(float(r) - out["reward"]) <= 1e-4
