@@ -29,8 +29,9 @@ import dronegates_jax as dg
 from conftest import FAST_COMPILE
 
 ROOT = Path(__file__).resolve().parents[1]
-EPOCH_STEPS = 1600  # 5 training steps of 64 envs x 5 steps x 1 batch of the fast preset
-SMALL = ["--num-envs", "64", "--timesteps", str(4 * EPOCH_STEPS), "--epochs", "4", "--episodes", "64"]
+EPOCH_STEPS = 1600  # 5 training steps of 64 envs x 5 steps x 1 batch of the residual preset
+SMALL = ["--num-envs", "64", "--timesteps", str(4 * EPOCH_STEPS), "--epochs", "4", "--episodes", "64",
+         "--preset", "residual"]  # its steering prior flies after so few steps (the default does not)
 PROGRESS = ("train [", "sweep [", "sweep (process")  # the progress bar's lines
 
 
