@@ -43,9 +43,9 @@ def test_reduced_run_learns(trained):
     assert base["success_rate"] < 0.75
     # measured 0.801 against 0.625 (0.887 with the step before its speed-up, which rounds otherwise in training)
     assert s["success_rate"] >= base["success_rate"] + 0.15, (s, base)
-    # most failures of the untrained policy are at the last gate (2.80 gates passed
-    # on average; trained 2.87): training must not lose gates on the way
-    assert s["mean_gates_passed"] >= base["mean_gates_passed"], (s, base)
+    # and it earns more of eq. 6 per episode (the untrained policy: 14.5); which gates a
+    # 100k-step policy loses on the way depends on the seed's run, so gates are not asserted
+    assert s["mean_return"] >= base["mean_return"] + 20.0, (s, base)
     assert s["env_steps"] >= SMALL["timesteps"] and not s["interrupted"]
 
 
