@@ -54,13 +54,8 @@ FAST = dict(
 # x mean starts at the observation's pace) (aim_gain, networks.py); otherwise
 # the settings that reached the highest success in 300k steps with that prior.
 RESIDUAL = dict(
-    learning_rate=1e-3, discounting=0.99, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
-    normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
-    unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
-    learning_rate_schedule="linear",
-    hidden=(64, 64), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.0, aim_gain=20.0,
-    curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
-    env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.99),
+    FAST, learning_rate=1e-3, discounting=0.99, hidden=(64, 64), aim_gain=20.0,
+    env=dict(FAST["env"], shaping_gamma=0.99),
 )
 PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
 DEFAULT_TIMESTEPS = 800_000
