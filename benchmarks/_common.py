@@ -41,7 +41,7 @@ def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:
     returns its whole-process wall time, summary.json and metrics.csv rows.
     One process per run: a process that trains many times keeps every
     compiled program and eventually runs out of memory for code."""
-    from dronegates_jax.io import read_float_csv, read_json
+    from dronegates_jax.runtime.files import read_float_csv, read_json
 
     cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out)]
     if cache:
@@ -74,6 +74,6 @@ def point_mass_process() -> float:
 
 def save_json(name: str, payload: dict) -> Path:
     """Writes benchmarks/results/<name>.json atomically and returns its path."""
-    from dronegates_jax.io import write_json
+    from dronegates_jax.runtime.files import write_json
 
     return write_json(RESULTS / f"{name}.json", payload)

@@ -44,8 +44,8 @@ def scripted_cell(scenario: str, mode: str, gate_mult: float) -> dict:
     import jax
 
     import dronegates_jax as dg
-    from dronegates_jax.scripted import steer_to_prediction
-    from dronegates_jax.training import TrainConfig
+    from dronegates_jax.evaluation.scripted import steer_to_prediction
+    from dronegates_jax.training.run import TrainConfig
 
     config = TrainConfig(scenario=scenario, obs_mode=mode)
     params = config.env_params(config.resolved())

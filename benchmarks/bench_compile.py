@@ -32,9 +32,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks._common import machine, save_json  # noqa: E402
-from dronegates_jax import training as T  # noqa: E402
-from dronegates_jax.brax_env import DroneGatesEnv  # noqa: E402
-from dronegates_jax.ppo_loop import AXIS, PPOSettings  # noqa: E402
+from dronegates_jax.training import run as T  # noqa: E402
+from dronegates_jax.wrappers.brax_env import DroneGatesEnv  # noqa: E402
+from dronegates_jax.training.ppo_loop import AXIS, PPOSettings  # noqa: E402
 
 VARIANTS = {"xla_defaults": None, "cpu_compiler_options": T.CPU_COMPILER_OPTIONS}
 

@@ -141,7 +141,9 @@ def breakdown(n: int, steps: int, repeats: int, whole: dict | None = None, refer
     """Where the time of one imm step goes: the same scan over gate motion alone
     (3 gates per env) and over the IMM filter alone (one step per env), in ms
     per step of n envs, beside the whole env step."""
-    from dronegates_jax import env as core, gates, imm
+    from dronegates_jax.env import core
+    from dronegates_jax.env import gates
+    from dronegates_jax.filters import imm
 
     params = dg.EnvParams()
     cfg = core.filter_config(params)
@@ -182,7 +184,8 @@ def flops(n: int) -> dict:
     per env step): the whole env step (imm observation), the IMM filter's step
     alone, and the point mass's update. With the measured times it gives the
     arithmetic rate each runs at, and what a ratio to the point mass asks for."""
-    from dronegates_jax import env as core, imm
+    from dronegates_jax.env import core
+    from dronegates_jax.filters import imm
 
     params = dg.EnvParams()
     cfg = core.filter_config(params)
@@ -212,7 +215,7 @@ def flops(n: int) -> dict:
 def crossing_ms(n: int, repeats: int) -> float:
     """ms of the crossing prediction (the predicted centre and k, imm) alone,
     for n envs at reset."""
-    from dronegates_jax import env as core
+    from dronegates_jax.env import core
 
     params = dg.EnvParams()
     _, s = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), n), params)

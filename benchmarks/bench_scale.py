@@ -69,7 +69,7 @@ def run_processes(cmd: list[str], n: int, logs: Path, name: str, cache: str) -> 
 
 
 def train(n: int, args, work: Path, cache: str) -> dict:
-    from dronegates_jax.io import read_float_csv, read_json
+    from dronegates_jax.runtime.files import read_float_csv, read_json
 
     # the same programs (their shapes do not depend on the length of a run): fills JAX's cache
     run_processes([str(ROOT / "train.py"), "--num-envs", str(args.num_envs), "--timesteps", "1", "--epochs", "1",
@@ -98,11 +98,11 @@ def sync_worker(argv) -> None:
     ap.add_argument("--pmeans", type=int)
     ap.add_argument("--repeats", type=int)
     ap.add_argument("--out")
-    from dronegates_jax import distributed
+    from dronegates_jax.runtime import distributed
 
     distributed.add_flags(ap)
     args = ap.parse_args(argv)
-    from dronegates_jax.cli import prepare_jax_env
+    from dronegates_jax.cli.common import prepare_jax_env
 
     prepare_jax_env()
     procs = distributed.start(distributed.check_flags(args))
@@ -112,9 +112,9 @@ def sync_worker(argv) -> None:
     import numpy as np
     from jax.flatten_util import ravel_pytree
 
-    from dronegates_jax.ppo_loop import AXIS, PPOSettings
-    from dronegates_jax.run_folder import params_template
-    from dronegates_jax.train_config import TrainConfig
+    from dronegates_jax.training.ppo_loop import AXIS, PPOSettings
+    from dronegates_jax.storage.run_folder import params_template
+    from dronegates_jax.training.train_config import TrainConfig
 
     spec = TrainConfig(num_envs=args.num_envs, processes=procs.count).resolved()
     norm, policy, value = params_template(spec)
@@ -159,10 +159,10 @@ def learn_step_ms(spec: dict, num_envs: int, repeats: int) -> dict:
     import numpy as np
 
     from dronegates_jax._brax import gradients
-    from dronegates_jax.brax_env import DroneGatesEnv
-    from dronegates_jax.ppo_loop import AXIS
-    from dronegates_jax.train_config import TrainConfig
-    from dronegates_jax.training import make_loop
+    from dronegates_jax.wrappers.brax_env import DroneGatesEnv
+    from dronegates_jax.training.ppo_loop import AXIS
+    from dronegates_jax.training.train_config import TrainConfig
+    from dronegates_jax.training.run import make_loop
 
     config = TrainConfig(num_envs=num_envs, processes=jax.process_count())
     loop = make_loop(spec, DroneGatesEnv(config.env_params(spec)), num_envs, 1, 1, anneal_env_steps=300_000)

@@ -71,14 +71,14 @@ def main(argv=None) -> None:
           f"sweep {cold['sweep_s']:.1f} s), warm {warm['process_wall_s']:.1f} s "
           f"({warm['ratio_to_point_mass_ppo']:.2f} x; sweep {warm['sweep_s']:.1f} s)", flush=True)
 
-    from dronegates_jax.cli import prepare_jax_env
+    from dronegates_jax.cli.common import prepare_jax_env
 
     prepare_jax_env()
     import jax
     import numpy as np
 
-    from dronegates_jax import evaluation
-    from dronegates_jax.run_folder import load_run
+    from dronegates_jax.evaluation import rollout as evaluation
+    from dronegates_jax.storage.run_folder import load_run
 
     r = load_run(run)
     params = r.env_params.replace(drone_speed_mult=1.0, gate_speed_mult=1.0)

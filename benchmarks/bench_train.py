@@ -40,7 +40,7 @@ from benchmarks._common import RESULTS, describe, machine, point_mass_process, s
 
 def hand_steering(run: Path) -> dict:
     """What of a run's policy is not the network's (config.json's spec): all 0 for the default."""
-    from dronegates_jax.io import read_json
+    from dronegates_jax.runtime.files import read_json
 
     spec = read_json(run / "config.json")["spec"]
     return {k: spec.get(k, 0.0) for k in ("aim_gain", "forward_bias")}
@@ -139,7 +139,7 @@ def main(argv=None) -> None:
     print(describe(out["machine"]), flush=True)
     previous = RESULTS / "bench_train.json"
     if previous.exists():  # the parts not run this time keep their last results
-        from dronegates_jax.io import read_json
+        from dronegates_jax.runtime.files import read_json
 
         kept = {k: v for k, v in read_json(previous).items() if k in ("seeds", "timing", "scaling") and k not in out}
         out = {**kept, **out, "parts_from_an_earlier_command": sorted(kept)}

@@ -56,8 +56,8 @@ from benchmarks._common import describe, machine, save_json, train_process  # no
 def course_changes(course) -> dict:
     """The fields of ``course`` (an EnvParams) that differ from the paper
     scenario's, as JSON values: what ``make_gymnax("paper", ...)`` needs."""
-    from dronegates_jax.run_folder import env_params_to_json
-    from dronegates_jax.scenarios import SCENARIOS
+    from dronegates_jax.storage.run_folder import env_params_to_json
+    from dronegates_jax.env.scenarios import SCENARIOS
 
     paper, ours = env_params_to_json(SCENARIOS["paper"]), env_params_to_json(course)
     return {k: v for k, v in ours.items() if v != paper[k]}
@@ -132,13 +132,13 @@ def main(argv=None) -> None:
         return
 
     t_start = time.perf_counter()
-    from dronegates_jax.cli import prepare_jax_env
+    from dronegates_jax.cli.common import prepare_jax_env
 
     prepare_jax_env()
     import jax
 
-    from dronegates_jax import evaluation
-    from dronegates_jax.run_folder import load_run
+    from dronegates_jax.evaluation import rollout as evaluation
+    from dronegates_jax.storage.run_folder import load_run
 
     print(describe(machine()), flush=True)
     work = Path(tempfile.mkdtemp(prefix="vs_gymnax_ppo-"))

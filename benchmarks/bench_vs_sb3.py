@@ -35,7 +35,7 @@ def sb3_run(env_kwargs: dict, timesteps: int, seed: int) -> dict:
     import torch
     from stable_baselines3 import PPO
 
-    import dronegates_jax.gym_env  # noqa: F401
+    import dronegates_jax.wrappers.gym_env  # noqa: F401
 
     torch.set_num_threads(1)
     env = gym.make("DroneGates-v0", **env_kwargs)
@@ -74,14 +74,14 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=1024)
     args = ap.parse_args(argv)
-    from dronegates_jax.cli import prepare_jax_env
+    from dronegates_jax.cli.common import prepare_jax_env
 
     prepare_jax_env()
     import jax
 
-    from dronegates_jax import evaluation
-    from dronegates_jax.run_folder import load_run
-    from dronegates_jax.training import FAST
+    from dronegates_jax.evaluation import rollout as evaluation
+    from dronegates_jax.storage.run_folder import load_run
+    from dronegates_jax.training.run import FAST
 
     work = Path(tempfile.mkdtemp(prefix="vs_sb3-"))
     env_kwargs = dict(FAST["env"])

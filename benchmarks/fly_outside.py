@@ -25,7 +25,7 @@ import numpy as np  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
 from benchmarks._common import machine, save_json  # noqa: E402
-from dronegates_jax import scripted  # noqa: E402
+from dronegates_jax.evaluation import scripted  # noqa: E402
 
 
 def fly(act, params: dg.EnvParams, n: int, seed: int) -> float:

@@ -67,8 +67,8 @@ import numpy as np  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
 from benchmarks import tune_imm  # noqa: E402
-from dronegates_jax import gates as gates_lib  # noqa: E402
-from dronegates_jax.env import filter_config  # noqa: E402
+from dronegates_jax.env import gates as gates_lib  # noqa: E402
+from dronegates_jax.env.core import filter_config  # noqa: E402
 
 MANOEUVRE = dg.PATTERNS.index("manoeuvre")
 

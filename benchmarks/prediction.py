@@ -29,8 +29,9 @@ import numpy as np  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
 from benchmarks._common import RESULTS, machine  # noqa: E402
-from dronegates_jax.io import write_json  # noqa: E402
-from dronegates_jax.scripted import steer_to_prediction  # noqa: E402
+from dronegates_jax.runtime.files import write_json  # noqa: E402
+from dronegates_jax.evaluation.scripted import steer_to_prediction  # noqa: E402
+from dronegates_jax.constants import HORIZON, PREDICTED_GATE  # noqa: E402
 
 
 def _fly(params: dg.EnvParams, key: jax.Array, n: int, steps: int):
@@ -44,9 +45,9 @@ def _fly(params: dg.EnvParams, key: jax.Array, n: int, steps: int):
         action = steer_to_prediction(obs, params)
         obs, state, _, _, _ = jax.vmap(dg.step, in_axes=(0, 0, 0, None))(jax.random.split(k, n), state, action, params)
         probs = state.filt.mode_probs if state.filt is not None else jnp.zeros((n, 0))
-        return (obs, state), {"pos": state.pos, "gates": state.gates.pos, "pred": obs[:, 10:12],
+        return (obs, state), {"pos": state.pos, "gates": state.gates.pos, "pred": obs[:, PREDICTED_GATE],
                               "gates_passed": state.gates_passed, "live": live, "probs": probs,
-                              "horizon": obs[:, 15]}
+                              "horizon": obs[:, HORIZON]}
 
     (_, final), trace = jax.lax.scan(body, (obs, state), jax.random.split(k_steps, steps))
     return trace, start, final.gates.pattern, final

@@ -27,8 +27,8 @@ import jax.numpy as jnp  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
 from benchmarks._common import machine, save_json  # noqa: E402
-from dronegates_jax.geometry import is_inside_boundaries  # noqa: E402
-from dronegates_jax.scripted import steer_to_prediction  # noqa: E402
+from dronegates_jax.env.geometry import is_inside_boundaries  # noqa: E402
+from dronegates_jax.evaluation.scripted import steer_to_prediction  # noqa: E402
 
 COUNTERS = ("nonfinite_obs", "nonfinite_reward", "nonfinite_filter", "negative_variance",
             "outside_box_live", "success_without_all_gates")

@@ -41,9 +41,9 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
-from dronegates_jax import gates as gates_lib  # noqa: E402
-from dronegates_jax import imm  # noqa: E402
-from dronegates_jax.env import filter_config  # noqa: E402
+from dronegates_jax.env import gates as gates_lib  # noqa: E402
+from dronegates_jax.filters import imm  # noqa: E402
+from dronegates_jax.env.core import filter_config  # noqa: E402
 
 PRE, WINDOW, L_RANGE = 40, 31, (10, 30)
 

@@ -12,24 +12,35 @@ command lines import first) does not import JAX: they can still set XLA_FLAGS.
 
 import importlib
 
-ACTION_SIZE = 3
+from dronegates_jax.constants import ACTION_SIZE, OBS_SIZE, OUTCOMES  # JAX-free
 
 _ATTRS = {
     "EnvParams": "dronegates_jax.params", "OBS_MODES": "dronegates_jax.params", "PATTERNS": "dronegates_jax.params",
-    "EnvState": "dronegates_jax.env", "reset": "dronegates_jax.env", "step": "dronegates_jax.env",
-    "OBS_SIZE": "dronegates_jax.env", "OUTCOMES": "dronegates_jax.env", "PAPER_FILTER": "dronegates_jax.scenarios",
-    "SCENARIOS": "dronegates_jax.scenarios",
-    "load_run": "dronegates_jax.run_folder", "evaluate": "dronegates_jax.evaluation",
+    "EnvState": "dronegates_jax.env.core", "reset": "dronegates_jax.env.core", "step": "dronegates_jax.env.core",
+    "PAPER_FILTER": "dronegates_jax.env.scenarios",
+    "SCENARIOS": "dronegates_jax.env.scenarios",
+    "load_run": "dronegates_jax.storage.run_folder", "evaluate": "dronegates_jax.evaluation.rollout",
     # needs the gymnax extra; loads (and imports gymnax) only when asked for
-    "make_gymnax": "dronegates_jax.gymnax_env",
+    "make_gymnax": "dronegates_jax.wrappers.gymnax_env",
 }
-_SUBMODULES = ("imm", "env", "gates", "geometry", "params", "trajectory", "evaluation", "training", "ppo_loop",
-               "networks", "run_folder", "brax_env", "gym_env", "gymnax_env",
-               "plots", "figures", "scripted", "io", "cli", "scenarios", "presets", "train_config", "compilation",
-               "evaluator", "resume", "run_plan", "checkpoints", "epochs", "program_cache", "course", "overrides",
-               "distributed")
+# The subpackages, bottom layer first (pyproject.toml's import-linter contract
+# holds the order), and the modules users reach as ``dg.<name>`` or
+# ``from dronegates_jax import <name>`` (``imm``, ``scripted``, ...).
+_SUBMODULES = {name: f"dronegates_jax.{name}" for name in (
+    "constants", "params", "runtime", "viz", "filters", "env", "wrappers", "policy", "storage", "evaluation",
+    "config", "training", "cli")}
+_SUBMODULES.update({
+    "imm": "dronegates_jax.filters.imm", "gates": "dronegates_jax.env.gates",
+    "geometry": "dronegates_jax.env.geometry", "trajectory": "dronegates_jax.env.trajectory",
+    "scenarios": "dronegates_jax.env.scenarios", "brax_env": "dronegates_jax.wrappers.brax_env",
+    "gym_env": "dronegates_jax.wrappers.gym_env", "gymnax_env": "dronegates_jax.wrappers.gymnax_env",
+    "networks": "dronegates_jax.policy.networks", "scripted": "dronegates_jax.evaluation.scripted",
+    "figures": "dronegates_jax.evaluation.figures", "plots": "dronegates_jax.viz.plots",
+    "run_folder": "dronegates_jax.storage.run_folder", "presets": "dronegates_jax.config.presets",
+    "course": "dronegates_jax.config.course", "overrides": "dronegates_jax.config.overrides",
+})
 
-__all__ = sorted(_ATTRS) + ["ACTION_SIZE", "imm"]
+__all__ = sorted(_ATTRS) + ["ACTION_SIZE", "OBS_SIZE", "OUTCOMES", "imm"]
 
 
 def __getattr__(name):
@@ -38,7 +49,7 @@ def __getattr__(name):
         globals()[name] = value
         return value
     if name in _SUBMODULES:
-        module = importlib.import_module(f"dronegates_jax.{name}")
+        module = importlib.import_module(_SUBMODULES[name])
         globals()[name] = module
         return module
     raise AttributeError(f"module 'dronegates_jax' has no attribute {name!r}")

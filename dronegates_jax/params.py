@@ -19,23 +19,8 @@ import jax
 import numpy as np
 from flax import struct
 
-OBS_MODES = ("imm", "cv", "none", "oracle")
-"""Observation modes: the IMM prediction (the paper), one constant-velocity
-Kalman filter, no prediction (the current measured gate position stands in for
-it), and an oracle (the true gate position at the predicted crossing time)."""
-HORIZON_MODES = ("intercept", "paper")
-"""Crossing-time rules (``EnvParams.horizon_mode``): the intercept (default) or Algorithm 2."""
-PREDICTIONS = ("switching", "frozen")
-"""Filter look-ahead rules (``EnvParams.imm_prediction``, imm.predict)."""
-HORIZON_GRID = 128
-"""The intercept rule searches crossing times 0..HORIZON_GRID-1 steps (a static
-size); ``max_horizon`` must stay below it."""
-
-FILTER_MODELS = ("cv", "ca", "harmonic")
-"""Motion models the IMM can hold (imm.py explains each)."""
-
-PATTERNS = ("static", "bounce", "sinusoid", "circle", "manoeuvre")
-"""Gate motion patterns, in the order of ``EnvParams.pattern_probs``."""
+from dronegates_jax.constants import (  # noqa: F401  (re-exported: EnvParams's options)
+    FILTER_MODELS, HORIZON_GRID, HORIZON_MODES, OBS_MODES, PATTERNS, PREDICTIONS)
 
 
 def _f32(*values: float) -> Any:

@@ -37,7 +37,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
-from dronegates_jax.compilation import enable_compile_cache  # noqa: E402
+from dronegates_jax.runtime.compilation import enable_compile_cache  # noqa: E402
 
 enable_compile_cache(CACHE)  # in case a plugin imported JAX before the variables were set
 
@@ -77,7 +77,7 @@ def trained_run(tmp_path_factory):
     """(folder, TrainResult) of SMALL, trained once per session through the
     session's program cache (its five programs compiled and stored: a later
     train() of the same settings loads them)."""
-    from dronegates_jax.training import TrainConfig, train
+    from dronegates_jax.training.run import TrainConfig, train
 
     out = tmp_path_factory.mktemp("trained")
     return out, train(TrainConfig(**SMALL), out, compile_cache=CACHE)
@@ -91,9 +91,9 @@ def loaded_run(trained_run):
 def make_run(folder: Path, hidden=None) -> Path:
     """A valid, untrained run folder (what train.py writes, minus the training):
     for the CLI checks that need a run but not a trained one."""
-    from dronegates_jax.io import write_json
-    from dronegates_jax.run_folder import env_params_to_json, params_template, params_to_bytes
-    from dronegates_jax.training import TrainConfig
+    from dronegates_jax.runtime.files import write_json
+    from dronegates_jax.storage.run_folder import env_params_to_json, params_template, params_to_bytes
+    from dronegates_jax.training.run import TrainConfig
 
     spec = TrainConfig().resolved()
     folder.mkdir(parents=True, exist_ok=True)
@@ -136,13 +136,10 @@ def tree_allclose(a, b, **kw):
 
 
 def load_cli(name):
-    """train.py or eval.py as a module, to run its main() in this process."""
-    import importlib.util
+    """The train.py or eval.py command's module, to run its main() in this process."""
+    import importlib
 
-    spec = importlib.util.spec_from_file_location(f"{name}_cli", ROOT / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return importlib.import_module(f"dronegates_jax.cli.{name}")
 
 
 def one_error_line(capsys, call):

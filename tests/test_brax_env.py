@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
+from dronegates_jax.wrappers.brax_env import DroneGatesEnv, wrap_for_training
 from dronegates_jax._brax import quiet_stdout
 
 with quiet_stdout():
@@ -85,7 +85,7 @@ def test_episode_length_must_match_the_core_time_limit():
 
 @pytest.mark.slow  # flies whole episodes
 def test_scripted_controller_succeeds_through_the_wrapper():
-    from dronegates_jax.scripted import steer_to_prediction
+    from dronegates_jax.evaluation.scripted import steer_to_prediction
 
     params = dg.EnvParams()
     env = wrap_for_training(DroneGatesEnv(params), episode_length=200)

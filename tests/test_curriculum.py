@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax import env as core
+from dronegates_jax.env import core
 from dronegates_jax._brax import quiet_stdout
-from dronegates_jax.brax_env import DroneGatesEnv, wrap_for_training
-from dronegates_jax.curriculum import Curriculum, check_curriculum_spec, make_curriculum
-from dronegates_jax.ppo_loop import PPOLoop
-from dronegates_jax.training import TrainConfig, ConfigError
+from dronegates_jax.wrappers.brax_env import DroneGatesEnv, wrap_for_training
+from dronegates_jax.training.curriculum import Curriculum, check_curriculum_spec, make_curriculum
+from dronegates_jax.training.ppo_loop import PPOLoop
+from dronegates_jax.training.run import TrainConfig, ConfigError
 
 with quiet_stdout():
     from brax.envs.base import Env, State

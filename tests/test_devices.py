@@ -20,8 +20,8 @@ ENV = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_forc
 
 SWEEP = """
 import jax, json
-from dronegates_jax import evaluation
-from dronegates_jax.scripted import steer_to_prediction
+from dronegates_jax.evaluation import rollout as evaluation
+from dronegates_jax.evaluation.scripted import steer_to_prediction
 import dronegates_jax as dg
 p = dg.EnvParams()
 pol = lambda o: steer_to_prediction(o, p)

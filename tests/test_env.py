@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax import env as env_lib
-from dronegates_jax import gates as gates_lib
-from dronegates_jax import imm
-from dronegates_jax.geometry import is_inside_boundaries
+from dronegates_jax.env import core as env_lib
+from dronegates_jax.env import gates as gates_lib
+from dronegates_jax.filters import imm
+from dronegates_jax.env.geometry import is_inside_boundaries
 
 import oracles
 from conftest import hand_state, jit_reset, jit_reset_batch, jit_step, static_params, tree_allclose

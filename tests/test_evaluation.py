@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax import evaluation
-from dronegates_jax.evaluator import make_sweep_program
-from dronegates_jax.networks import make_policy_fn
-from dronegates_jax.program_cache import ProgramCache
-from dronegates_jax.scripted import steer_to_prediction
-from dronegates_jax.run_folder import params_template
+from dronegates_jax.evaluation import rollout as evaluation
+from dronegates_jax.evaluation.programs import make_sweep_program
+from dronegates_jax.policy.networks import make_policy_fn
+from dronegates_jax.runtime.program_cache import ProgramCache
+from dronegates_jax.evaluation.scripted import steer_to_prediction
+from dronegates_jax.storage.run_folder import params_template
 
 from conftest import load_cli, make_run, one_error_line, static_params
 
@@ -253,7 +253,7 @@ def test_eval_cli_across_runs(tmp_path, eval_main, trained_run):
 
 @pytest.mark.slow  # draws every figure of a run
 def test_figures_from_a_real_run(trained_run, tmp_path):
-    from dronegates_jax import figures
+    from dronegates_jax.evaluation import figures
 
     import shutil
 
@@ -284,7 +284,7 @@ def write_config(run: Path, change) -> None:
 def test_load_run_errors_name_what_is_wrong(tmp_path):
     from flax import serialization
 
-    from dronegates_jax.run_folder import RunError, load_run
+    from dronegates_jax.storage.run_folder import RunError, load_run
 
     with pytest.raises(RunError, match="does not exist"):
         load_run(tmp_path / "nope")
@@ -390,8 +390,8 @@ def test_eval_cli_errors_from_outside(tmp_path):
 
 
 def test_progress_line_names_its_unit_and_shows_only_the_metrics_it_has(capsys):
-    from dronegates_jax.checkpoints import Progress
-    from dronegates_jax.cli import progress_printer
+    from dronegates_jax.training.checkpoints import Progress
+    from dronegates_jax.cli.common import progress_printer
 
     progress_printer("sweep", unit="cells")(Progress(6, 36, 1.0, {"success_rate": 0.5}))
     progress_printer("train")(Progress(1000, 4000, 1.0, {"success_rate": 0.25, "episode_reward": 12.5}))

@@ -6,7 +6,7 @@ import jax
 import numpy as np
 
 import dronegates_jax as dg
-from dronegates_jax.scripted import steer_to_prediction
+from dronegates_jax.evaluation.scripted import steer_to_prediction
 
 EPISODES, T = 256, 120
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax import gates as gl
+from dronegates_jax.env import gates as gl
 
 N, T = 128, 400
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
+from dronegates_jax.env.geometry import gate_crossing, is_inside_boundaries
 
 BOX = np.array([10.0, 5.0, 3.0], np.float32)  # NumPy: importing a test module starts no JAX backend
 

@@ -7,7 +7,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import dronegates_jax as dg
-import dronegates_jax.gym_env  # noqa: F401  (registers DroneGates-v0)
+import dronegates_jax.wrappers.gym_env  # noqa: F401  (registers DroneGates-v0)
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_bad_parameters_are_rejected():
     with pytest.raises(ValueError, match="gate_radius"):
         gym.make("DroneGates-v0", gate_radius=0.0)
     with pytest.raises(ValueError, match="render_mode"):
-        dronegates_jax.gym_env.DroneGatesGymEnv(render_mode="human")
+        dronegates_jax.wrappers.gym_env.DroneGatesGymEnv(render_mode="human")
 
 
 @pytest.mark.sb3

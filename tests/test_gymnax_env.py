@@ -19,8 +19,8 @@ import jax.numpy as jnp  # noqa: E402
 from gymnax.environments import environment, spaces  # noqa: E402
 
 import dronegates_jax as dg  # noqa: E402
-from dronegates_jax import gymnax_env  # noqa: E402
-from dronegates_jax.env import BOUNDARY, SUCCESS, TIMEOUT  # noqa: E402
+from dronegates_jax.wrappers import gymnax_env  # noqa: E402
+from dronegates_jax.env.core import BOUNDARY, SUCCESS, TIMEOUT  # noqa: E402
 
 SIX = gymnax_env.STEP_RETURNS == 6
 _core_reset = jax.jit(dg.reset)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import IMMEstimator, KalmanFilter
 
-from dronegates_jax import imm
+from dronegates_jax.filters import imm
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -48,7 +48,7 @@ if len(sys.argv) > 2:
 import numpy as np
 sys.path.insert(0, os.path.join(os.environ["PYTHONPATH"], "tests"))
 from test_ppo_loop import EPISODE, SETTINGS, PointMass, factory, wrap
-from dronegates_jax.ppo_loop import PPOLoop
+from dronegates_jax.training.ppo_loop import PPOLoop
 
 
 class OneProcessKeys(PPOLoop):

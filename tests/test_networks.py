@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import dronegates_jax as dg
-from dronegates_jax.networks import make_apply_fn
-from dronegates_jax.run_folder import params_template
-from dronegates_jax.training import TrainConfig
+from dronegates_jax.policy.networks import make_apply_fn
+from dronegates_jax.storage.run_folder import params_template
+from dronegates_jax.training.run import TrainConfig
 
 
 def test_default_policy_is_the_network_alone():
@@ -93,7 +93,7 @@ class _Reads(dict):
 
 
 def test_the_apply_function_is_shared_by_specs_of_one_network_only():
-    from dronegates_jax import networks
+    from dronegates_jax.policy import networks
 
     for preset in ("fast", "residual", "paper"):
         spec = _Reads(TrainConfig(preset=preset).resolved())

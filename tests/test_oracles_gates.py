@@ -9,7 +9,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import dronegates_jax as dg
-from dronegates_jax import gates as gl
+from dronegates_jax.env import gates as gl
 
 import oracles as orc
 from conftest import jit_reset

@@ -276,7 +276,7 @@ def test_crossing_time_exactly_at_a_whole_number_of_steps(x, y, z, cy, cz, cap, 
     # tolerance here). A filter of one model in force (identity transition,
     # mode probabilities 1, 0) holding a centre at rest: its path is that centre
     # exactly; the step's k and the intercept over that path against the loop.
-    from dronegates_jax import env as env_lib
+    from dronegates_jax.env import core as env_lib
 
     p = dg.EnvParams(v_max=(0.125, 0.125, 0.125), meas_dropout=0.99999, max_horizon=cap,
                      imm_transition=((1.0, 0.0), (0.0, 1.0)), pattern_probs=(1.0, 0.0, 0.0, 0.0, 0.0))
@@ -298,7 +298,7 @@ def test_crossing_time_exactly_at_a_whole_number_of_steps(x, y, z, cy, cz, cap, 
 
 def test_intercept_over_a_given_path_is_the_loop_over_k():
     # env.intercept on arbitrary paths (jumps, bounces, rows past the cap)
-    from dronegates_jax import env as env_lib
+    from dronegates_jax.env import core as env_lib
 
     rng = np.random.default_rng(5)
     search = jax.jit(lambda path, s, p: env_lib.intercept(path, s, p))

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax import course, overrides
-from dronegates_jax.course import build_course
-from dronegates_jax.overrides import SettingError, format_setting, help_text, parse_sets
-from dronegates_jax.presets import FAST, PRESETS
-from dronegates_jax.train_config import ConfigError, TrainConfig
+from dronegates_jax.config import course
+from dronegates_jax.config import overrides
+from dronegates_jax.config.course import build_course
+from dronegates_jax.config.overrides import SettingError, format_setting, help_text, parse_sets
+from dronegates_jax.config.presets import FAST, PRESETS
+from dronegates_jax.training.train_config import ConfigError, TrainConfig
 
 
 def test_values_are_typed_by_the_field():

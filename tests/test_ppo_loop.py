@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from dronegates_jax._brax import quiet_stdout
-from dronegates_jax.ppo_loop import PPOLoop, PPOSettings
+from dronegates_jax.training.ppo_loop import PPOLoop, PPOSettings
 
 with quiet_stdout():
     from brax.envs.base import Env, State

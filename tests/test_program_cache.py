@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dronegates_jax.program_cache import LazyProgram, ProgramCache, program_key, signature
+from dronegates_jax.runtime.program_cache import LazyProgram, ProgramCache, program_key, signature
 
 
 @jax.jit
@@ -65,17 +65,17 @@ def test_the_environment_digest_covers_source_flags_and_jax_configuration(tmp_pa
     import shutil
     from pathlib import Path
 
-    import dronegates_jax.program_cache as pc
+    import dronegates_jax.runtime.program_cache as pc
 
     base = pc.environment_digest()
     assert pc.environment_digest() == base
     package = tmp_path / "dronegates_jax"
-    shutil.copytree(Path(pc.__file__).parent, package, ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(Path(pc.__file__).parents[1], package, ignore=shutil.ignore_patterns("__pycache__"))
     assert pc.environment_digest(package) == base  # the same source
-    env = package / "env.py"
+    env = package / "env" / "core.py"
     env.write_bytes(env.read_bytes().replace(b"_TINY = 1e-6", b"_TINY = 1e-7"))
-    assert pc.environment_digest(package) != base  # one constant changed
-    (package / "env.py").unlink()
+    assert pc.environment_digest(package) != base  # one constant changed, in a subpackage
+    (package / "env" / "core.py").unlink()
     assert pc.environment_digest(package) != base  # a module gone
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_enable_fast_math=true")
     assert pc.environment_digest() != base
@@ -251,7 +251,7 @@ SCRIPT = textwrap.dedent("""
     n = jax.device_count()
     g = jax.pmap(lambda x: jnp.tanh(x) * 2 + x.sum(), axis_name="i")
     xs = jnp.arange(3.0 * n).reshape(n, 3)
-    from dronegates_jax.program_cache import ProgramCache
+    from dronegates_jax.runtime.program_cache import ProgramCache
     jax.config.update("jax_compilation_cache_dir", {xla!r})
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -292,7 +292,7 @@ def test_programs_load_in_a_fresh_process_beside_the_persistent_cache(tmp_path, 
 
 LAPACK_SCRIPT = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
-    from dronegates_jax.program_cache import ProgramCache
+    from dronegates_jax.runtime.program_cache import ProgramCache
     qr = jax.jit(lambda x: jnp.linalg.qr(x)[0] @ jnp.ones(3))
     x = jnp.arange(9.0).reshape(3, 3) + jnp.eye(3)
     cache = ProgramCache({programs!r})

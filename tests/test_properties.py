@@ -12,8 +12,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import dronegates_jax as dg
-from dronegates_jax.geometry import is_inside_boundaries
-from dronegates_jax.scripted import steer_to_prediction
+from dronegates_jax.env.geometry import is_inside_boundaries
+from dronegates_jax.evaluation.scripted import steer_to_prediction
 
 N, T = 24, 150
 POLICIES = ("random", "bang_bang", "into_wall", "scripted", "hover", "huge")

@@ -105,7 +105,7 @@ def test_the_step_equals_the_reference(scenario, mode, gate_mult, changes):
 def test_remainder_is_jnp_mod_bitwise():
     """gates.remainder against jnp.mod on spans that are and are not powers of
     two, x over +-1000 spans, near multiples of the span and tiny negatives."""
-    from dronegates_jax import gates
+    from dronegates_jax.env import gates
 
     rng = np.random.default_rng(0)
     f = jax.jit(lambda x, y: (gates.remainder(x, y), jnp.mod(x, y)))
@@ -126,7 +126,8 @@ def test_rollout_position_is_step_one_k_times(mult, interval):
     manoeuvre within 1e-5 m (float32 round-off: the two compiled programs
     round a circle's final sin / cos and a manoeuvre's switch differently,
     see the module's docstring)."""
-    from dronegates_jax import env as env_lib, gates
+    from dronegates_jax.env import core as env_lib
+    from dronegates_jax.env import gates
 
     p = env_lib._as_jax(dg.EnvParams(gate_speed_mult=mult, manoeuvre_interval=np.float32(interval)))
     g = jax.vmap(gates.sample, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(int(mult)), 512), p)

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 
 import dronegates_jax as dg
-from dronegates_jax.networks import make_policy_fn
-from dronegates_jax.run_folder import RunError, load_run, params_template
-from dronegates_jax.training import (PROBE_EPISODES, ConfigError, TrainConfig, evaluate_params, make_evaluator,
+from dronegates_jax.policy.networks import make_policy_fn
+from dronegates_jax.storage.run_folder import RunError, load_run, params_template
+from dronegates_jax.training.run import (PROBE_EPISODES, ConfigError, TrainConfig, evaluate_params, make_evaluator,
                                      train)
-from dronegates_jax.evaluation import summarize
+from dronegates_jax.evaluation.rollout import summarize
 
 from conftest import CACHE, SMALL, XLA_DEFAULTS, jit_reset_batch, load_cli, make_run, one_error_line
 
@@ -127,9 +127,9 @@ def test_compiler_options_change_no_bit_of_init_and_the_evaluator(trained):
     intercept crossing time, the shaping term's sum rounds differently in its
     last bit; the reset and PPO's collect step round some env results
     differently too: benchmarks/bench_compile.py)."""
-    from dronegates_jax.brax_env import DroneGatesEnv
-    from dronegates_jax.program_cache import ProgramCache
-    from dronegates_jax.training import CPU_COMPILER_OPTIONS, make_loop
+    from dronegates_jax.wrappers.brax_env import DroneGatesEnv
+    from dronegates_jax.runtime.program_cache import ProgramCache
+    from dronegates_jax.training.run import CPU_COMPILER_OPTIONS, make_loop
 
     _, result = trained
     spec, env_params = result.spec, result.env_params
@@ -193,7 +193,7 @@ def test_interrupted_run_leaves_a_loadable_checkpoint(interrupted):
 def test_resume_finishes_the_run_an_uninterrupted_one_would_have(trained, interrupted, tmp_path):
     import shutil
 
-    from dronegates_jax.training import resume_point
+    from dronegates_jax.training.run import resume_point
 
     out, result = trained
     copy = tmp_path / "copy"
@@ -220,7 +220,7 @@ def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
     from policy.msgpack: parameters and normaliser, fresh optimiser and envs."""
     import shutil
 
-    from dronegates_jax.training import resume_point
+    from dronegates_jax.training.run import resume_point
 
     out, result = trained
     copy = tmp_path / "copy"
@@ -249,7 +249,7 @@ def test_resume_without_trainer_state_restores_parameters(trained, tmp_path):
 def test_a_trainer_state_that_does_not_fit_leaves_the_run_as_it_was(trained, tmp_path):
     import shutil
 
-    from dronegates_jax.training import resume_point
+    from dronegates_jax.training.run import resume_point
 
     out, _ = trained
     copy = tmp_path / "copy"
@@ -315,7 +315,7 @@ def test_train_cli_bad_sets_exit_2_with_one_line(args, needle, tmp_path, capsys,
 
 def test_train_cli_refuses_a_key_the_preset_and_envparams_both_claim(tmp_path, capsys, monkeypatch):
     """No such key exists today (tests/test_overrides.py checks); a preset given one shows the check."""
-    from dronegates_jax.presets import FAST, PRESETS
+    from dronegates_jax.config.presets import FAST, PRESETS
 
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
     monkeypatch.setitem(PRESETS, "fast", {**FAST, "max_steps": 100})
@@ -329,9 +329,9 @@ def test_train_cli_set_and_scenario_reach_the_run(tmp_path, monkeypatch):
     config.json records them, the env it trained on has them (in the
     documented order: scenario, the preset's env fields, --set), and its
     network is the width --set asked for."""
-    from dronegates_jax.course import build_course
-    from dronegates_jax.presets import FAST
-    from dronegates_jax.training import resume_point
+    from dronegates_jax.config.course import build_course
+    from dronegates_jax.config.presets import FAST
+    from dronegates_jax.training.run import resume_point
 
     monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "0")
     out = tmp_path / "run"

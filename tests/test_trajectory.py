@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import dronegates_jax as dg
-from dronegates_jax import trajectory
+from dronegates_jax.env import trajectory
 
 from conftest import jit_reset, jit_step
 

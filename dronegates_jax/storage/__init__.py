@@ -1,0 +1,1 @@
+"""Run folders on disk: what train.py writes and ``load_run`` reads."""

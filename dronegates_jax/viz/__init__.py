@@ -1,0 +1,1 @@
+"""Drawing: training curves, the speed heatmap, a frame of an episode (matplotlib)."""

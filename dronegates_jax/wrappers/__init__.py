@@ -1,0 +1,1 @@
+"""The env behind other interfaces: Brax (with the re-randomising auto-reset), Gymnasium, gymnax."""
