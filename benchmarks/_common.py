@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+from dronegates_jax.runtime.files import read_float_csv, read_json, write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -41,8 +43,6 @@ def train_process(args: list[str], out: Path, cache: str | None = None) -> dict:
     returns its whole-process wall time, summary.json and metrics.csv rows.
     One process per run: a process that trains many times keeps every
     compiled program and eventually runs out of memory for code."""
-    from dronegates_jax.runtime.files import read_float_csv, read_json
-
     cmd = [sys.executable, str(ROOT / "train.py"), *args, "--out", str(out)]
     if cache:
         cmd += ["--cache", cache]
@@ -65,15 +65,21 @@ def steady_sps(rows: list[dict]) -> float:
 def point_mass_process() -> float:
     """Wall seconds of the reference: Brax PPO on a point mass, 300k steps, whole process."""
     t0 = time.perf_counter()
-    res = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "point_mass_ppo.py")], capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "benchmarks.point_mass_ppo"], capture_output=True,
                          text=True, cwd=ROOT, env={**os.environ, "JAX_ENABLE_COMPILATION_CACHE": "false"})
     if res.returncode != 0:
         raise RuntimeError(res.stderr[-2000:])
     return round(time.perf_counter() - t0, 2)
 
 
-def save_json(name: str, payload: dict) -> Path:
-    """Writes benchmarks/results/<name>.json atomically and returns its path."""
-    from dronegates_jax.runtime.files import write_json
+def save_json(name: str, payload: dict, folder: Path = RESULTS) -> Path:
+    """Writes ``folder/<name>.json`` atomically (benchmarks/results/ by
+    default; a study passes its own results folder) and returns its path."""
+    return write_json(folder / f"{name}.json", payload)
 
-    return write_json(RESULTS / f"{name}.json", payload)
+
+def results_writer(study_file: str):
+    """``save_json`` into the results folder beside a study's or a tool's script
+    (``studies/<name>/results/``, ``tools/results/``): ``save_results = results_writer(__file__)``."""
+    folder = Path(study_file).resolve().parent / "results"
+    return lambda name, payload: save_json(name, payload, folder)

@@ -1,7 +1,7 @@
 """Compile cost of train()'s five programs under XLA's defaults and under
 ``training.CPU_COMPILER_OPTIONS``, side by side in one process.
 
-    python benchmarks/bench_compile.py [--repeats 5]
+    python -m benchmarks.bench_compile [--repeats 5]
 
 For the default run (`train.py`: 1,024 envs, preset fast, IMM observation)
 each program (init, reset, PPO's collect and learn steps, evaluator) is traced
@@ -25,16 +25,15 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-from benchmarks._common import machine, save_json  # noqa: E402
-from dronegates_jax.training import run as T  # noqa: E402
-from dronegates_jax.wrappers.brax_env import DroneGatesEnv  # noqa: E402
-from dronegates_jax.training.ppo_loop import AXIS, PPOSettings  # noqa: E402
+from benchmarks._common import machine, save_json
+from dronegates_jax.training import run as T
+from dronegates_jax.wrappers.brax_env import DroneGatesEnv
+from dronegates_jax.training.ppo_loop import AXIS, PPOSettings
 
 VARIANTS = {"xla_defaults": None, "cpu_compiler_options": T.CPU_COMPILER_OPTIONS}
 
@@ -118,7 +117,7 @@ def main() -> None:
               f"{r['cpu_compiler_options_run_median_s']:.4f} s (x{r['run_time_ratio']:.2f}), "
               f"bit-identical {r['bit_identical']}", flush=True)
     path = save_json("bench_compile", {
-        "command": "python benchmarks/bench_compile.py " + " ".join(sys.argv[1:]),
+        "command": "python -m benchmarks.bench_compile " + " ".join(sys.argv[1:]),
         "compiler_options": T.CPU_COMPILER_OPTIONS, "repeats": args.repeats, "machine": machine(), "programs": rows})
     print(f"wrote {path}")
 

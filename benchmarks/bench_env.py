@@ -1,6 +1,6 @@
 """Environment throughput: env steps/s of jit(lax.scan(vmap(step))).
 
-    python benchmarks/bench_env.py [--envs 1 256 1024 8192] [--modes none imm] [--steps 200] [--repeats 5]
+    python -m benchmarks.bench_env [--envs 1 256 1024 8192] [--modes none imm] [--steps 200] [--repeats 5]
 
 Each measurement is one jitted call that resets ``n`` envs and runs ``steps``
 vmapped steps under lax.scan with random actions (biased forward); the figure
@@ -20,7 +20,7 @@ and XLA's cost analysis counts the flops of one env step, of the IMM's and of
 the point mass's, per env step.
 Saves benchmarks/results/bench_env.json.
 
-    python benchmarks/bench_env.py --baseline REF [--envs 1024 8192] [--modes none imm] [--pairs 5]
+    python -m benchmarks.bench_env --baseline REF [--envs 1024 8192] [--modes none imm] [--pairs 5]
 
 The step of commit REF (``git archive`` into a temporary folder) against the
 working tree's, each timed in its own process, alternated A/B/A/B (``pairs``
@@ -52,14 +52,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # --src DIR (a --baseline worker): time the package in DIR, a checkout of another commit
 _SRC = sys.argv[sys.argv.index("--src") + 1] if "--src" in sys.argv else str(ROOT)
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, _SRC)
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax
+import jax.numpy as jnp
 
-import dronegates_jax as dg  # noqa: E402
-from benchmarks._common import describe, machine, save_json  # noqa: E402
+import dronegates_jax as dg
+from benchmarks._common import describe, machine, save_json
 
 LIBCALLS = ("fmodf", "sinf", "cosf", "sincosf")
 
@@ -326,7 +324,7 @@ def baseline(args, facts: dict) -> None:
         print(f"{name}: breakdown {first[name]['breakdown']}; flops per env step {c['env_step']['flops_per_env_step']:.0f}"
               f" (IMM {c['imm_step']['flops_per_env_step']:.0f}); library calls {first[name]['libcalls']}", flush=True)
     path = save_json("bench_env_baseline", {
-        "benchmark": "bench_env --baseline", "command": "python benchmarks/bench_env.py " + " ".join(sys.argv[1:]),
+        "benchmark": "bench_env --baseline", "command": "python -m benchmarks.bench_env " + " ".join(sys.argv[1:]),
         "machine": facts, "baseline": ref, "work": head + ("+uncommitted" if dirty else ""), "pairs": args.pairs,
         "results": rows, "breakdown": {name: first[name]["breakdown"] for name in runs},
         "cost_analysis": {name: first[name]["cost_analysis"] for name in runs},
@@ -386,7 +384,7 @@ def main(argv=None) -> None:
           f"(IMM {cost['imm_step']['flops_per_env_step']:.0f}), point mass "
           f"{cost['point_mass_step']['flops_per_env_step']:.0f}; the env step runs at {env_rate / 1e9:.1f} GFLOP/s",
           flush=True)
-    path = save_json("bench_env", {"benchmark": "bench_env", "command": "python benchmarks/bench_env.py " + " ".join(argv or sys.argv[1:]),
+    path = save_json("bench_env", {"benchmark": "bench_env", "command": "python -m benchmarks.bench_env " + " ".join(argv or sys.argv[1:]),
                                    "machine": facts, "results": rows, "reference": list(reference.values()),
                                    "breakdown": parts, "cost_analysis": cost})
     print(f"saved {path}")

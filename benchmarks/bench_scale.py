@@ -1,6 +1,6 @@
 """One process against several on JAX's distributed runtime, on this machine.
 
-    python benchmarks/bench_scale.py [--num-envs 1024] [--timesteps 300000] [--processes 2]
+    python -m benchmarks.bench_scale [--num-envs 1024] [--timesteps 300000] [--processes 2]
 
 - training: `train.py --num-envs N --timesteps T` as one process, then as
   --processes processes x 1 device (a free local port, gloo collectives), the
@@ -38,9 +38,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import describe, machine, save_json, steady_sps  # noqa: E402
+from benchmarks._common import describe, machine, save_json, steady_sps
 
 
 def free_port() -> int:
@@ -235,7 +234,7 @@ def main(argv=None) -> None:
     facts = machine()
     print(describe(facts), flush=True)
     payload = {
-        "benchmark": "bench_scale", "command": "python benchmarks/bench_scale.py " + " ".join(argv or sys.argv[1:]),
+        "benchmark": "bench_scale", "command": "python -m benchmarks.bench_scale " + " ".join(argv or sys.argv[1:]),
         "machine": facts, "load_average_1_5_15_min": {"before": [round(x, 2) for x in load_before],
                                                        "after": [round(x, 2) for x in os.getloadavg()]},
         "runs": [one, several],

@@ -3,7 +3,7 @@ default grid (6 x 6 cells x 1,024 episodes) as a whole eval.py process,
 cold <= 1.0 x and warm <= 0.5 x a Brax PPO point-mass run of 300k steps
 (1,024 envs, whole process, ``benchmarks/point_mass_ppo.py``); evaluation throughput.
 
-    python benchmarks/bench_sweep.py [--run runs/NAME]
+    python -m benchmarks.bench_sweep [--run runs/NAME]
 
 Without --run it trains one (`train.py --num-envs 1024`) in a temporary
 folder. Then:
@@ -28,9 +28,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, point_mass_process, save_json  # noqa: E402
+from benchmarks._common import machine, point_mass_process, save_json
 
 MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
 
@@ -96,7 +95,7 @@ def main(argv=None) -> None:
     jax.block_until_ready(fn(grid, keys))
     t_all = time.perf_counter() - t0
     cells = len(MULTS) ** 2
-    out = {"benchmark": "bench_sweep", "command": "python benchmarks/bench_sweep.py " + " ".join(argv or sys.argv[1:]),
+    out = {"benchmark": "bench_sweep", "command": "python -m benchmarks.bench_sweep " + " ".join(argv or sys.argv[1:]),
            "machine": machine(), "grid": f"{len(MULTS)} x {len(MULTS)}", "episodes_per_cell": args.episodes,
            "eval_py_cold": cold, "eval_py_warm": warm,
            "point_mass_ppo_process_s": {"before": ref_before, "after": ref_after, "mean": ref},

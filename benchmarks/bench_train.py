@@ -1,8 +1,8 @@
 """Training goals, measured: success over seeds, whole-process wall time cold
 and warm, and throughput / memory against the number of envs.
 
-    python benchmarks/bench_train.py                 # all three parts
-    python benchmarks/bench_train.py --parts seeds   # or: timing, scaling
+    python -m benchmarks.bench_train                 # all three parts
+    python -m benchmarks.bench_train --parts seeds   # or: timing, scaling
 
 Every run is `python train.py ...` in a subprocess (so wall time is the whole
 process, and peak memory is that process's), with its summary.json read back.
@@ -33,9 +33,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import RESULTS, describe, machine, point_mass_process, save_json, steady_sps, train_process  # noqa: E402
+from benchmarks._common import RESULTS, describe, machine, point_mass_process, save_json, steady_sps, train_process
 
 
 def hand_steering(run: Path) -> dict:
@@ -57,7 +56,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     work = Path(tempfile.mkdtemp(prefix="bench_train-"))
     cache = str(work / "cache")
-    out: dict = {"benchmark": "bench_train", "command": "python benchmarks/bench_train.py " + " ".join(argv or sys.argv[1:]),
+    out: dict = {"benchmark": "bench_train", "command": "python -m benchmarks.bench_train " + " ".join(argv or sys.argv[1:]),
                  "machine": None}  # at the end: JAX here would take a GPU's memory from train.py's processes
     def label(run: dict) -> dict:
         """Prints once what train.py ran on (its summary.json's backend and device)."""

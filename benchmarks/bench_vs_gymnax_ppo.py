@@ -48,9 +48,8 @@ from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import describe, machine, save_json, train_process  # noqa: E402
+from benchmarks._common import describe, machine, save_json, train_process
 
 
 def course_changes(course) -> dict:

@@ -3,7 +3,7 @@ Table 2's settings on DroneGates-v0 (the paper's stack, minus its NumPy
 env), and this project's `train.py`, each for 300k steps.
 
     pip install -e ".[bench]"        # torch 2.13.0 (CPU) + stable-baselines3
-    python benchmarks/bench_vs_sb3.py [--timesteps 300000] [--seed 0]
+    python -m benchmarks.bench_vs_sb3 [--timesteps 300000] [--seed 0]
 
 Both learn the same env (the fast preset's EnvParams: eq. 6 plus the timeout
 penalty and lateral shaping, IMM observation). Both are evaluated on the same
@@ -25,9 +25,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from benchmarks._common import machine, save_json, train_process  # noqa: E402
+from benchmarks._common import machine, save_json, train_process
 
 
 def sb3_run(env_kwargs: dict, timesteps: int, seed: int) -> dict:
@@ -108,7 +107,7 @@ def main(argv=None) -> None:
 
     warm = statistics.median(warm_runs)
     result = {
-        "benchmark": "bench_vs_sb3", "command": "python benchmarks/bench_vs_sb3.py " + " ".join(argv or sys.argv[1:]),
+        "benchmark": "bench_vs_sb3", "command": "python -m benchmarks.bench_vs_sb3 " + " ".join(argv or sys.argv[1:]),
         "machine": machine(), "env_params": env_kwargs, "episodes": args.episodes, "seed": args.seed,
         "sb3": {"wall_s": round(sb3["wall_s"], 1), "env_steps": sb3["steps"],
                 "steps_per_s": round(sb3["steps"] / sb3["wall_s"]), "success_rate": sb3_eval["success_rate"],

@@ -1,6 +1,6 @@
 """The reference the speed goals are ratios to: Brax PPO on a bare point mass.
 
-    python benchmarks/point_mass_ppo.py [--timesteps 300000] [--num-envs 1024]
+    python -m benchmarks.point_mass_ppo [--timesteps 300000] [--num-envs 1024]
 
 A 3-D point mass in a 10 x 5 x 3 m box starting near x = 0.5 m, a velocity
 action clipped to [-1, 1] x 0.15 m/s a 1 s step, reward = the x progress
@@ -19,12 +19,11 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax
+import jax.numpy as jnp
 
-from dronegates_jax._brax import Env, State, quiet_stdout  # noqa: E402
+from dronegates_jax._brax import Env, State, quiet_stdout
 
 BOX, V_MAX, END_X = jnp.array([10.0, 5.0, 3.0]), jnp.array([0.15, 0.1, 0.1]), 3.5
 

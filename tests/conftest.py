@@ -11,7 +11,7 @@ from pathlib import Path
 # Before JAX is imported: a fresh cache folder for this test run, shared by the
 # subprocesses the tests start (they inherit the environment). JAX reads the
 # JAX_* variables at import; train.py / eval.py read DRONEGATES_JAX_CACHE.
-# DRONEGATES_TESTS_CACHE names a folder to keep instead (benchmarks/mutation.sh
+# DRONEGATES_TESTS_CACHE names a folder to keep instead (tools/mutation.sh
 # shares one across its many short test runs).
 _KEEP = os.environ.get("DRONEGATES_TESTS_CACHE")
 CACHE = Path(_KEEP) if _KEEP else Path(tempfile.mkdtemp(prefix="dronegates-tests-cache-"))
@@ -64,7 +64,7 @@ def pytest_unconfigure(config):
 
 @pytest.fixture(autouse=True)
 def _fresh_traces_under_mutmut():
-    """Under mutmut (benchmarks/mutation.sh) a test must trace the code it
+    """Under mutmut (tools/mutation.sh) a test must trace the code it
     calls, so that its coverage is recorded and a mutant really runs: a jitted
     function traced by an earlier test would be served from JAX's caches."""
     if os.environ.get("MUTANT_UNDER_TEST") == "stats":  # mutmut's coverage pass

@@ -628,7 +628,7 @@ def test_prediction_error_of_a_stale_measurement_by_hand():
     assert float(info["pred_error_rel"]) == pytest.approx(0.15 / np.linalg.norm(truth), abs=1e-5)
 
 
-# --- cases the mutation run found unchecked (benchmarks/mutation.sh) ------------------------
+# --- cases the mutation run found unchecked (tools/mutation.sh) ------------------------
 
 
 def test_paper_horizon_predictions_come_from_the_filter_of_the_mode():

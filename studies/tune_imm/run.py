@@ -1,6 +1,6 @@
 """Tune the gate filters' noises, rates and transition matrix by gradient descent.
 
-    python benchmarks/tune_imm.py [--scenario paper] [--gate-mults 1 3] [--models cv ca harmonic] [--steps 300]
+    python -m studies.tune_imm.run [--scenario paper] [--gate-mults 1 3] [--models cv ca harmonic] [--steps 300]
 
 The filter is a differentiable JAX function, so its parameters are fitted
 (optax Adam on log-parameters and transition-matrix logits) to minimise the
@@ -23,7 +23,7 @@ one model on one pattern alone: what the model can do when the pattern is
 known (a ceiling for the IMM on it). ``--out NAME`` names the results file.
 
 Prints the fitted values (as EnvParams fields) and the error per pattern before
-and after, beside no prediction; saves benchmarks/results/tune_imm_<scenario>.json.
+and after, beside no prediction; saves studies/tune_imm/results/tune_imm_<scenario>.json.
 """
 
 from __future__ import annotations
@@ -33,17 +33,19 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import optax  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
 
-import dronegates_jax as dg  # noqa: E402
-from dronegates_jax.env import gates as gates_lib  # noqa: E402
-from dronegates_jax.filters import imm  # noqa: E402
-from dronegates_jax.env.core import filter_config  # noqa: E402
+import dronegates_jax as dg
+from benchmarks._common import machine, results_writer
+from dronegates_jax.env import gates as gates_lib
+from dronegates_jax.filters import imm
+from dronegates_jax.env.core import filter_config
+
+save_results = results_writer(__file__)
 
 PRE, WINDOW, L_RANGE = 40, 31, (10, 30)
 
@@ -245,8 +247,6 @@ def table(params: dg.EnvParams, fitted: dg.EnvParams, test) -> tuple[str, list]:
 
 
 def main(argv=None) -> None:
-    from benchmarks._common import machine, save_json
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--gate-mults", type=float, nargs="+", default=None,
@@ -298,8 +298,8 @@ def main(argv=None) -> None:
     after, rows = table(params, fitted, test)
     print("after (held-out windows):\n" + after)
     print("fitted:", fields(fitted))
-    path = save_json(args.out or f"tune_imm_{args.scenario}", {
-        "benchmark": "tune_imm", "command": "python benchmarks/tune_imm.py " + " ".join(argv or sys.argv[1:]),
+    path = save_results(args.out or f"tune_imm_{args.scenario}", {
+        "benchmark": "tune_imm", "command": "python -m studies.tune_imm.run " + " ".join(argv or sys.argv[1:]),
         "machine": machine(), "scenario": args.scenario, "gate_speed_mults": mults, "steps": args.steps,
         "hinge": args.hinge, "targets": targets, "separation": args.separation,
         "sep_target": args.sep_target, "fitted": fields(fitted), "loss_cv": [cv_loss[0], cv_loss[-1]],

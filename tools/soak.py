@@ -1,7 +1,7 @@
 """Soak: >= 1e8 env steps over extreme parameters in float32, counting
 non-finite values and broken invariants (goal: 0 of each).
 
-    python benchmarks/soak.py [--steps 100000000] [--envs 8192] [--chunk 250]
+    python -m tools.soak [--steps 100000000] [--envs 8192] [--chunk 250]
 
 Every chunk draws fresh per-env EnvParams (vmapped, one compile) from the
 extreme ranges - speed multipliers 0.1-10, measurement noise 0-0.5 m,
@@ -10,7 +10,7 @@ scripted and hugely out-of-range actions (a different mix per env), resetting
 each episode the step after it ends. Counted per step and env: non-finite
 observations, rewards, IMM means / covariances / mode probabilities;
 covariance diagonals < 0; the drone outside the box in a live episode;
-success without every gate. Saves benchmarks/results/soak.json.
+success without every gate. Saves tools/results/soak.json.
 """
 
 from __future__ import annotations
@@ -20,15 +20,14 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
+import jax
+import jax.numpy as jnp
 
-import dronegates_jax as dg  # noqa: E402
-from benchmarks._common import machine, save_json  # noqa: E402
-from dronegates_jax.env.geometry import is_inside_boundaries  # noqa: E402
-from dronegates_jax.evaluation.scripted import steer_to_prediction  # noqa: E402
+import dronegates_jax as dg
+from benchmarks._common import machine, results_writer
+from dronegates_jax.env.geometry import is_inside_boundaries
+from dronegates_jax.evaluation.scripted import steer_to_prediction
 
 COUNTERS = ("nonfinite_obs", "nonfinite_reward", "nonfinite_filter", "negative_variance",
             "outside_box_live", "success_without_all_gates")
@@ -126,14 +125,14 @@ def main(argv=None) -> None:
     wall = time.perf_counter() - t0
     print(file=sys.stderr)
     steps = n_chunks * per_chunk
-    result = {"benchmark": "soak", "command": "python benchmarks/soak.py " + " ".join(argv or sys.argv[1:]),
+    result = {"benchmark": "soak", "command": "python -m tools.soak " + " ".join(argv or sys.argv[1:]),
               "machine": machine(), "env_steps": steps, "episodes_ended": episodes, "envs": args.envs,
               "dtype": "float32", "counts": totals, "nonfinite_total": totals["nonfinite_obs"]
               + totals["nonfinite_reward"] + totals["nonfinite_filter"], "wall_s": round(wall, 1),
               "first_chunk_s_incl_compile": round(first, 1), "steps_per_s": round(steps / wall),
               "ranges": {"drone_speed_mult": [0.1, 10], "gate_speed_mult": [0.1, 10], "meas_noise_std": [0, 0.5],
                          "meas_dropout": [0, 0.9]}}
-    path = save_json("soak", result)
+    path = results_writer(__file__)("soak", result)
     print(f"{steps:,} env steps ({episodes:,} episodes) in {wall:.0f} s: {totals}")
     print(f"saved {path}")
 

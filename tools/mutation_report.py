@@ -1,4 +1,4 @@
-"""The mutation run's targets and its report (benchmarks/mutation.sh drives it).
+"""The mutation run's targets and its report (tools/mutation.sh drives it).
 
 ``--names TARGET`` prints the mutants of TARGET (geometry, imm, env or all)
 that have no result yet, generating them first (mutmut's own generation) when
@@ -218,7 +218,7 @@ def report(seconds: int | None) -> dict:
     from importlib import metadata
 
     return {
-        "tool": f"mutmut {metadata.version('mutmut')}", "command": "bash benchmarks/mutation.sh",
+        "tool": f"mutmut {metadata.version('mutmut')}", "command": "bash tools/mutation.sh",
         "targets": {"geometry": "every function", "imm": "every function", "env": list(ENV_FUNCTIONS)},
         "tests": "pyproject.toml [tool.mutmut] pytest_add_cli_args_test_selection; per mutant, the tests that "
                  "reach its function, stopping at the first failure",

@@ -1,7 +1,7 @@
 """How well could any predictor do on the manoeuvre pattern? Reference errors
 beside the filters, on tune_imm.py's windows.
 
-    python benchmarks/manoeuvre_bound.py [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
+    python -m studies.manoeuvre_bound.run [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
                                          [--particles 4096] [--jitter 0.06 0.006] [--seed 11] [--out NAME]
 
 The windows are tune_imm.py's (``tune_imm.track_states``: a track of the manoeuvre pattern, the filter
@@ -49,7 +49,7 @@ pattern and its exact law:
 
 The gap between the filters and these is what the filters cannot see from
 1 cm measurements of a motion whose acceleration changes every 4-15 steps.
-Saves benchmarks/results/manoeuvre_bound.json.
+Saves studies/manoeuvre_bound/results/manoeuvre_bound.json.
 """
 
 from __future__ import annotations
@@ -59,16 +59,18 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import dronegates_jax as dg  # noqa: E402
-from benchmarks import tune_imm  # noqa: E402
-from dronegates_jax.env import gates as gates_lib  # noqa: E402
-from dronegates_jax.env.core import filter_config  # noqa: E402
+import dronegates_jax as dg
+from benchmarks._common import machine, results_writer
+from studies.tune_imm import run as tune_imm
+from dronegates_jax.env import gates as gates_lib
+from dronegates_jax.env.core import filter_config
+
+save_results = results_writer(__file__)
 
 MANOEUVRE = dg.PATTERNS.index("manoeuvre")
 
@@ -157,8 +159,6 @@ def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, ji
 
 
 def main(argv=None) -> None:
-    from benchmarks._common import machine, save_json
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="paper", choices=sorted(dg.SCENARIOS))
     ap.add_argument("--gate-mults", type=float, nargs="+", default=[1.0, 3.0])
@@ -201,8 +201,8 @@ def main(argv=None) -> None:
         print(lines[-1], flush=True)
     table = "\n".join(lines)
     print("manoeuvre pattern, mean error at the crossing over the approach (m):\n" + table)
-    path = save_json(args.out, {
-        "benchmark": "manoeuvre_bound", "command": "python benchmarks/manoeuvre_bound.py " + " ".join(argv or sys.argv[1:]),
+    path = save_results(args.out, {
+        "benchmark": "manoeuvre_bound", "command": "python -m studies.manoeuvre_bound.run " + " ".join(argv or sys.argv[1:]),
         "machine": machine(), "scenario": args.scenario, "windows": args.windows, "draws": args.draws, "seed": args.seed,
         "particles": args.particles, "jitter": args.jitter,
         "rows": rows, "table": table, "seconds": round(time.perf_counter() - t0, 1)})

@@ -1,6 +1,6 @@
 """Prediction error at the actual crossing, and the scripted flyer's success.
 
-    python benchmarks/prediction.py [--episodes 1024] [--gate-mults 1 3 6] [--modes none cv imm oracle]
+    python -m studies.prediction.run [--episodes 1024] [--gate-mults 1 3 6] [--modes none cv imm oracle]
 
 For every gate pattern (each course made of that pattern only) x gate speed x
 observation mode, the scripted controller (``scripted.steer_to_prediction``,
@@ -11,7 +11,7 @@ the approach (obs[10:12], every step while that gate was active) and the
 gate's true centre when the drone actually crossed its plane (interpolated
 within the crossing step); the figure is the mean over approach steps and
 gates. Also the mean mode probability of each filter model over the same
-steps, and the success rate. Saves benchmarks/results/prediction.json.
+steps, and the success rate. Saves studies/prediction/results/prediction.json.
 """
 
 from __future__ import annotations
@@ -21,17 +21,18 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import dronegates_jax as dg  # noqa: E402
-from benchmarks._common import RESULTS, machine  # noqa: E402
-from dronegates_jax.runtime.files import write_json  # noqa: E402
-from dronegates_jax.evaluation.scripted import steer_to_prediction  # noqa: E402
-from dronegates_jax.constants import HORIZON, PREDICTED_GATE  # noqa: E402
+import dronegates_jax as dg
+from benchmarks._common import machine
+from dronegates_jax.runtime.files import write_json
+from dronegates_jax.evaluation.scripted import steer_to_prediction
+from dronegates_jax.constants import HORIZON, PREDICTED_GATE
+
+RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def _fly(params: dg.EnvParams, key: jax.Array, n: int, steps: int):
@@ -179,7 +180,7 @@ def main(argv=None):
         mixed += m
         print(tables(c, m), flush=True)
     md = tables(cells, mixed)
-    write_json(Path(args.out), {"benchmark": "prediction", "command": "python benchmarks/prediction.py "
+    write_json(Path(args.out), {"benchmark": "prediction", "command": "python -m studies.prediction.run "
                                 + " ".join(argv or sys.argv[1:]), "machine": machine(),
                                 "episodes": args.episodes, "seconds": round(time.perf_counter() - t0, 1),
                                 "cells": cells, "mixed": mixed, "table_markdown": md})

@@ -3,13 +3,13 @@ fresh episodes flown through the public dg.reset / dg.step in a plain Python
 loop over steps (not evaluation.py), by the scripted flyer and by trained
 policies loaded with dg.load_run.
 
-    python benchmarks/fly_outside.py [--runs runs/check-none runs/check-cv ...] [--episodes 1024]
+    python -m studies.fly_outside.run [--runs runs/check-none runs/check-cv ...] [--episodes 1024]
 
 - scripted: ``scripted.steer_to_prediction`` in every observation mode, on the
   "intercept" scenario and on the default course at gate speed x6;
 - runs: each folder's policy on its own course (e.g. the folders of
   ``python train.py --scenario intercept --obs-mode M --seed 2 --out runs/check-M``).
-Saves benchmarks/results/fly_outside.json.
+Saves studies/fly_outside/results/fly_outside.json.
 """
 
 from __future__ import annotations
@@ -18,14 +18,15 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import numpy as np
 
-import dronegates_jax as dg  # noqa: E402
-from benchmarks._common import machine, save_json  # noqa: E402
-from dronegates_jax.evaluation import scripted  # noqa: E402
+import dronegates_jax as dg
+from benchmarks._common import machine, results_writer
+from dronegates_jax.evaluation import scripted
+
+save_results = results_writer(__file__)
 
 
 def fly(act, params: dg.EnvParams, n: int, seed: int) -> float:
@@ -49,7 +50,7 @@ def main(argv=None) -> None:
     ap.add_argument("--episodes", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=777)
     args = ap.parse_args(argv)
-    out = {"benchmark": "fly_outside", "command": "python benchmarks/fly_outside.py " + " ".join(sys.argv[1:]),
+    out = {"benchmark": "fly_outside", "command": "python -m studies.fly_outside.run " + " ".join(sys.argv[1:]),
            "episodes": args.episodes, "seed": args.seed, "scripted": {}, "runs": {}}
     courses = {"intercept": dg.SCENARIOS["intercept"], "paper gate x6": dg.EnvParams(gate_speed_mult=6.0)}
     for name, course in courses.items():
@@ -68,7 +69,7 @@ def main(argv=None) -> None:
         print(f"{folder} ({run.env_params.obs_mode}): {rate} % (its summary: "
               f"{100 * run.summary['success_rate']:.1f} %)", flush=True)
     out["machine"] = machine()
-    print(f"saved {save_json('fly_outside', out)}")
+    print(f"saved {save_results('fly_outside', out)}")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ policy is the network alone) and, on request, the residual preset (the
 network around hand-written steering at the prediction, which could make a
 prediction look useful by itself).
 
-    python benchmarks/ablation.py [--scenarios paper intercept] [--variants default residual]
+    python -m studies.ablation.run [--scenarios paper intercept] [--variants default residual]
                                   [--modes none cv imm oracle] [--seeds 0 1 2 3 4] [--gate-mults 1]
 
 Each cell trains `train.py --num-envs 1024 --scenario S` (the default steps
@@ -15,7 +15,7 @@ the first epoch-end whose 128-episode evaluation reached 90 % success (None
 if it never did). The arms of one table differ only in the observation mode.
 Beside them, the scripted flyer (scripted.steer_to_prediction: it steers at
 the observation's prediction) on the same course, 1,024 fresh episodes per
-mode that has a prediction. Saves benchmarks/results/ablation.json and
+mode that has a prediction. Saves studies/ablation/results/ablation.json and
 prints Markdown tables.
 """
 
@@ -29,10 +29,11 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+ROOT = Path(__file__).resolve().parents[2]
 
-from benchmarks._common import machine, save_json, train_process  # noqa: E402
+from benchmarks._common import machine, results_writer, train_process
+
+save_results = results_writer(__file__)
 
 
 VARIANTS = {"default": [], "residual": ["--preset", "residual"]}
@@ -131,7 +132,7 @@ def main(argv=None) -> None:
                 print(json.dumps(scripted[-1]), flush=True)
     md = tables(cells, scripted, args.modes, args.gate_mults)
     print(md)
-    path = save_json("ablation", {"benchmark": "ablation", "command": "python benchmarks/ablation.py "
+    path = save_results("ablation", {"benchmark": "ablation", "command": "python -m studies.ablation.run "
                                   + " ".join(argv or sys.argv[1:]), "machine": machine(), "cells": cells, "scripted": scripted,
                                   "seconds": round(time.perf_counter() - t0, 1), "table_markdown": md})
     print(f"saved {path}")

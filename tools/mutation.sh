@@ -2,14 +2,14 @@
 # Mutation run (issue 19): mutmut over geometry.py, imm.py and the reward /
 # termination / observation functions of env.py, against the tests of those
 # modules (tests/test_geometry.py, test_imm.py, test_env.py: pyproject's
-# [tool.mutmut]). Writes benchmarks/results/mutation.json: every mutant's
+# [tool.mutmut]). Writes tools/results/mutation.json: every mutant's
 # status, the score killed / (total - equivalent), the run time, and each
 # surviving mutant with its diff and why it is equivalent (or that it is not).
 #
-#   bash benchmarks/mutation.sh              # the whole run (hours on 2 busy cores)
-#   bash benchmarks/mutation.sh geometry     # one target: geometry, imm or env
-#   MUTATION_CHILDREN=4 bash benchmarks/mutation.sh   # parallel workers (default: the cores)
-#   MUTATION_SAMPLE=150 bash benchmarks/mutation.sh    # a random 150 mutants a module (seed 0)
+#   bash tools/mutation.sh              # the whole run (hours on 2 busy cores)
+#   bash tools/mutation.sh geometry     # one target: geometry, imm or env
+#   MUTATION_CHILDREN=4 bash tools/mutation.sh   # parallel workers (default: the cores)
+#   MUTATION_SAMPLE=150 bash tools/mutation.sh    # a random 150 mutants a module (seed 0)
 #
 # The whole run is ~1,900 mutants (geometry 58, imm ~940, env's targets ~880)
 # at 0.2-0.35 a second on 2 cores: 1.5-2.5 hours. A sample estimates the score
@@ -41,11 +41,11 @@ fi
 if [ "${MUTATION_FRESH:-0}" = 1 ]; then rm -rf mutants; fi
 export DRONEGATES_TESTS_CACHE=${DRONEGATES_TESTS_CACHE:-$PWD/mutants/.jax-cache}
 export TF_CPP_MIN_LOG_LEVEL=3
-mkdir -p mutants benchmarks/results
+mkdir -p mutants tools/results
 start=$(date +%s)
-# the mutants to run: those of the targets (benchmarks/mutation_report.py
+# the mutants to run: those of the targets (tools/mutation_report.py
 # --names) that have no result yet
 "$PY" -m mutmut run --max-children "${MUTATION_CHILDREN:-$(nproc)}" \
-    $("$PY" benchmarks/mutation_report.py --names "${1:-all}" --sample "${MUTATION_SAMPLE:-0}") || true
+    $("$PY" tools/mutation_report.py --names "${1:-all}" --sample "${MUTATION_SAMPLE:-0}") || true
 end=$(date +%s)
-"$PY" benchmarks/mutation_report.py --seconds $((end - start)) --out benchmarks/results/mutation.json
+"$PY" tools/mutation_report.py --seconds $((end - start)) --out tools/results/mutation.json
