@@ -50,8 +50,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# --src DIR (a --baseline worker): time the package in DIR, a checkout of another commit
-_SRC = sys.argv[sys.argv.index("--src") + 1] if "--src" in sys.argv else str(ROOT)
 
 import jax
 import jax.numpy as jnp
@@ -248,7 +246,7 @@ def worker(args) -> None:
     """One side of --baseline: the rows (and with --parts the breakdown, the
     flops and the library calls) of the package on sys.path, as JSON to --json."""
     rows = [measure(n, mode, args.steps, args.repeats) for n in args.envs for mode in args.modes]
-    out = {"src": _SRC, "rows": rows}
+    out = {"src": str(Path(dg.__file__).resolve().parents[1]), "rows": rows}
     if args.parts:
         n = max(args.envs)
         imm_row = next((r for r in rows if r["num_envs"] == n and r["obs_mode"] == "imm"), None)
@@ -289,16 +287,18 @@ def baseline(args, facts: dict) -> None:
         for pair in range(args.pairs):
             for name, src_dir in sides.items():
                 out = tmp / f"{name}_{pair}.json"
-                cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--src", src_dir, "--json", str(out),
+                cmd = [sys.executable, "-m", "benchmarks.bench_env", "--worker", "--json", str(out),
                        "--envs", *map(str, args.envs), "--modes", *args.modes, "--steps", str(args.steps),
                        "--repeats", str(args.repeats)]
-                env = dict(os.environ)
+                # the worker runs in src_dir, whose dronegates_jax comes first on sys.path
+                # (python -m puts the working folder there); benchmarks/ from this checkout
+                env = {**os.environ, "PYTHONPATH": str(ROOT)}
                 if pair == 0:
                     dump = tmp / f"dump_{name}"
                     cmd += ["--parts", "--dump", str(dump)]
                     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_dump_to={dump}"
                                         " --xla_dump_hlo_module_re=.*env_step_probe.*").strip()
-                subprocess.run(cmd, check=True, cwd=ROOT, env=env)
+                subprocess.run(cmd, check=True, cwd=src_dir, env=env)
                 runs[name].append(json.loads(out.read_text()))
                 r = runs[name][-1]["rows"]
                 print(f"pair {pair + 1}/{args.pairs} {name:8s}: " + ", ".join(
@@ -341,7 +341,6 @@ def main(argv=None) -> None:
     ap.add_argument("--baseline", metavar="REF", help="time the step of commit REF against the working tree's")
     ap.add_argument("--pairs", type=int, default=5, help="--baseline: A/B pairs of processes")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--src", help=argparse.SUPPRESS)
     ap.add_argument("--json", help=argparse.SUPPRESS)
     ap.add_argument("--parts", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--dump", help=argparse.SUPPRESS)
