@@ -9,10 +9,13 @@ every ``eval.py`` / ``dronegates-eval`` command ``BUDGET["eval"]``. Lines that
 set up the machine rather than use the project (creating or activating a
 virtualenv, ``pip install``, running pytest: CI's own steps) are skipped.
 A block fenced as ``text`` or ``console`` is output or a file listing, not run.
+A block that needs an optional dependency this environment lacks (the gymnax
+or bench extra) is left out and the page reported as skipped; CI installs them.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import subprocess
@@ -31,6 +34,9 @@ BUDGET = {"train": "--timesteps 8192 --num-envs 64 --episodes 32 --epochs 1",
           "eval": "--episodes 16"}
 SKIPPED = re.compile(r"^\s*(python3? -m venv|\. \S*activate|source \S*activate|(python3? -m )?pip install"
                      r"|python3? -m pytest|pytest)\b")
+OPTIONAL = {"gymnax": "gymnax", "rejax": "gymnax", "stable_baselines3": "bench", "torch": "bench",
+            "gymnasium": "gym", "make_gymnax": "gymnax"}
+"""What a block may need beyond the core install (a name it imports or calls -> the extra)."""
 _FENCE = re.compile(r"^```(\w+)[^\n]*\n(.*?)^```", re.M | re.S)
 _TRAIN = re.compile(r"((?:python3? )?(?:\S*/)?train\.py|dronegates-train)([^\n&|;]*)")
 _EVAL = re.compile(r"((?:python3? )?(?:\S*/)?eval\.py|dronegates-eval)([^\n&|;]*)")
@@ -39,6 +45,13 @@ _EVAL = re.compile(r"((?:python3? )?(?:\S*/)?eval\.py|dronegates-eval)([^\n&|;]*
 def blocks(page: Path) -> list[tuple[str, str]]:
     """The (language, source) of each python / bash block of ``page``, in order."""
     return [(lang, body) for lang, body in _FENCE.findall(page.read_text()) if lang in ("python", "bash")]
+
+
+def missing(body: str) -> list[str]:
+    """The optional dependencies a block uses that are not installed here."""
+    used = set(re.findall(r"^\s*(?:import|from)\s+(\w+)", body, re.M)) | set(re.findall(r"\b(make_gymnax)\b", body))
+    return sorted({OPTIONAL[n] for n in used if n in OPTIONAL
+                   and importlib.util.find_spec("gymnax" if n == "make_gymnax" else n) is None})
 
 
 def _budget(kind: str):
@@ -88,9 +101,17 @@ def test_every_block_of_the_page_runs(page):
         work = Path(work)
         for name in LINKED:
             (work / name).symlink_to(ROOT / name)
-        env = {**os.environ, "DRONEGATES_JAX_CACHE": str(CACHE), "PYTHONPATH": str(ROOT)}
+        # `python` in a block is this interpreter (its virtualenv's bin/ first on PATH)
+        path = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+        env = {**os.environ, "DRONEGATES_JAX_CACHE": str(CACHE), "PYTHONPATH": str(ROOT), "PATH": path}
+        left_out = []
         for i, (lang, body) in enumerate(todo):
+            if missing(body):
+                left_out.append(f"block {i + 1} (needs the {', '.join(missing(body))} extra)")
+                continue
             cmd = ["bash", "-euo", "pipefail", "-c", on_budget(body)] if lang == "bash" else [sys.executable, "-c", body]
             res = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=900)
             assert res.returncode == 0, (f"{page.name} block {i + 1} ({lang}) failed:\n{body}\n--- stderr:\n"
                                          f"{res.stderr[-3000:]}\n--- stdout:\n{res.stdout[-1500:]}")
+        if left_out:
+            pytest.skip(f"{page.name}: every other block ran; left out {'; '.join(left_out)}")
