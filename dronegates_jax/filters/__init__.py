@@ -1,1 +1,1 @@
-"""Gate-motion filters: per-axis motion models, Kalman kernels, the IMM (``imm.step``, ``imm.predict``)."""
+"""Gate-motion filters: ``models`` (per-axis motion models), ``kalman`` (one-model kernels), ``imm`` (``imm.step``, ``imm.predict``)."""

@@ -26,7 +26,7 @@ from flax import struct
 from dronegates_jax.filters import kalman
 from dronegates_jax.filters.models import (  # noqa: F401  (MODELS, DIM_X, model_matrices: imm's names too)
     DIM_X, DIM_Z, MODELS, as_matrix, f3, model_matrices)
-# The kernels' and models' former names here, for code that reaches them through imm (the tests).
+# The names tests/ reach the models and kernels by, through imm.
 from dronegates_jax.filters.kalman import cholesky2 as _cholesky2  # noqa: F401
 from dronegates_jax.filters.kalman import log_likelihood as _log_likelihood  # noqa: F401
 from dronegates_jax.filters.kalman import reflect as _reflect  # noqa: F401
