@@ -13,11 +13,11 @@ The reference, measured in the same process at every env count: a bare JAX
 point mass (3-D position, a velocity action clipped to the drone's speeds, the
 box check, the same vmap + lax.scan, random actions drawn the same way). Each
 row's ``ratio_to_point_mass`` is its steps/s over the point mass's at that
-batch: the figure that survives this machine's hour-to-hour drift. The
+batch: the figure that survives a shared machine's drift in speed. The
 breakdown at the largest batch splits an imm step into gate motion, the IMM
 filter and the rest (observation, prediction search, reward, termination),
 and XLA's cost analysis counts the flops of one env step, of the IMM's and of
-the point mass's, per env step.
+the point mass's, per env step (those per-part figures: benchmarks/_env_parts.py).
 Saves benchmarks/results/bench_env.json.
 
     python -m benchmarks.bench_env --baseline REF [--envs 1024 8192] [--modes none imm] [--pairs 5]
@@ -33,33 +33,54 @@ breakdown per part (gate motion, IMM step, crossing prediction, observation
 and reward) at the largest batch, XLA's flops per env step
 (``compiled.cost_analysis()``) and the library calls in the compiled step's
 object code (call sites of ``fmodf``, ``sinf``, ``cosf``, ``sincosf`` in the
-code XLA emits, from ``--xla_dump_to``). Saves
-benchmarks/results/bench_env_baseline.json.
+code XLA emits, from ``--xla_dump_to``). The parent's side is
+benchmarks/_env_baseline.py. Saves benchmarks/results/bench_env_baseline.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 ROOT = Path(__file__).resolve().parents[1]
-# --src DIR (a --baseline worker): time the package in DIR, a checkout of another commit
+# --src DIR (a --baseline worker): the package folder it times (another commit's, or the working tree's),
+# recorded in its JSON. NOTE: nothing puts DIR on sys.path (the scripts make no sys.path edits), and
+# _env_baseline starts the worker as a script path, under which `benchmarks` does not import: --baseline
+# needs its worker started so that DIR's package and this folder's benchmarks/ both import.
 _SRC = sys.argv[sys.argv.index("--src") + 1] if "--src" in sys.argv else str(ROOT)
 
 import jax
 import jax.numpy as jnp
 
 import dronegates_jax as dg
+from benchmarks import _env_parts
 from benchmarks._common import describe, machine, save_json
+from benchmarks._env_baseline import baseline
 
-LIBCALLS = ("fmodf", "sinf", "cosf", "sincosf")
+
+def env_internals() -> SimpleNamespace:
+    """The env's internal functions that the per-part figures time, from the
+    package on sys.path: the subpackage layout (``dronegates_jax.env.core``,
+    ``.env.gates``, ``.filters.imm``) or the flat one of older commits, which
+    a --baseline worker may time (``dronegates_jax.env`` the core module,
+    ``dronegates_jax.gates``, ``dronegates_jax.imm``)."""
+    # TODO(integrator): the names looked up here, all in one place: core.filter_config,
+    #   core._crossing_prediction, core._as_jax, gates.sample, gates.step, imm.init, imm.step.
+    #   Point them at their final modules once dronegates_jax/env/core.py's split lands
+    #   (the crossing search, _crossing_prediction and _as_jax, may move to dronegates_jax/env/crossing.py).
+    try:  # imported here, not at the top: a --baseline commit of the flat layout has no such modules
+        from dronegates_jax.env import core, gates
+        from dronegates_jax.filters import imm
+    except ImportError:  # the flat layout
+        core, gates, imm = dg.env, dg.gates, dg.imm
+    return SimpleNamespace(filter_config=core.filter_config, crossing_prediction=core._crossing_prediction,
+                           as_jax=core._as_jax, gate_sample=gates.sample, gate_step=gates.step,
+                           imm_init=imm.init, imm_step=imm.step)
 
 
 def make_run(n: int, steps: int, params: dg.EnvParams):
@@ -135,113 +156,10 @@ def measure(n: int, mode: str, steps: int, repeats: int) -> dict:
             "cpu_median_s": round(statistics.median(cpu), 5)}
 
 
-def breakdown(n: int, steps: int, repeats: int, whole: dict | None = None, reference: dict | None = None) -> dict:
-    """Where the time of one imm step goes: the same scan over gate motion alone
-    (3 gates per env) and over the IMM filter alone (one step per env), in ms
-    per step of n envs, beside the whole env step."""
-    from dronegates_jax.env import core
-    from dronegates_jax.env import gates
-    from dronegates_jax.filters import imm
-
-    params = dg.EnvParams()
-    cfg = core.filter_config(params)
-    g0 = jax.vmap(gates.sample, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
-    f0 = jax.vmap(imm.init, in_axes=(0, None))(jnp.tile(jnp.array([2.5, 1.5]), (n, 1)), cfg)
-
-    @jax.jit
-    def gate_run(g, params):
-        step = jax.vmap(gates.step, in_axes=(0, None))
-        return jax.lax.scan(lambda g, _: (step(g, params), None), g, None, steps)[0]
-
-    @jax.jit
-    def imm_run(f, key):
-        z = 0.01 * jax.random.normal(key, (steps, n, 2)) + jnp.array([2.5, 1.5])
-        step = jax.vmap(imm.step, in_axes=(0, 0, None))
-        return jax.lax.scan(lambda f, zt: (step(f, zt, cfg), None), f, z)[0]
-
-    def ms_per_step(fn, *args):
-        jax.block_until_ready(fn(*args))
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times.append(time.perf_counter() - t0)
-        return round(1e3 * statistics.median(times) / steps, 4)
-
-    whole = whole or measure(n, "imm", steps, repeats)  # main's own rows at n where it measured them
-    reference = reference or point_mass(n, steps, repeats)
-    out = {"num_envs": n, "env_step_ms": round(1e3 * whole["median_s"] / steps, 4),
-           "gate_motion_ms": ms_per_step(gate_run, g0, params), "imm_step_ms": ms_per_step(imm_run, f0, jax.random.PRNGKey(1))}
-    out["rest_ms"] = round(out["env_step_ms"] - out["gate_motion_ms"] - out["imm_step_ms"], 4)
-    out["point_mass_step_ms"] = round(1e3 * reference["median_s"] / steps, 4)
-    return out
-
-
-def flops(n: int) -> dict:
-    """XLA's cost analysis of one step of n envs (flops and bytes its ops touch,
-    per env step): the whole env step (imm observation), the IMM filter's step
-    alone, and the point mass's update. With the measured times it gives the
-    arithmetic rate each runs at, and what a ratio to the point mass asks for."""
-    from dronegates_jax.env import core
-    from dronegates_jax.filters import imm
-
-    params = dg.EnvParams()
-    cfg = core.filter_config(params)
-    keys = jax.random.split(jax.random.PRNGKey(0), n)
-    _, state = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(keys, params)
-    action = jnp.zeros((n, 3))
-    filt = state.filt
-    z = state.meas
-
-    def cost(fn, *args):
-        c = jax.jit(fn).lower(*args).compile().cost_analysis()
-        c = c[0] if isinstance(c, list) else c
-        return {"flops_per_env_step": round(c.get("flops", 0.0) / n, 1),
-                "bytes_per_env_step": round(c.get("bytes accessed", 0.0) / n, 1)}
-
-    vmax = params.v_max * params.drone_speed_mult
-    return {
-        "num_envs": n,
-        "env_step": cost(lambda k, s, a: jax.vmap(dg.step, in_axes=(0, 0, 0, None))(k, s, a, params)[:3],
-                         keys, state, action),
-        "imm_step": cost(lambda f, z: jax.vmap(imm.step, in_axes=(0, 0, None))(f, z, cfg), filt, z),
-        "point_mass_step": cost(lambda x, a: jnp.clip(x + params.dt * vmax * jnp.clip(a, -1.0, 1.0), 0.0,
-                                                      params.box_size), state.pos, action),
-    }
-
-
-def crossing_ms(n: int, repeats: int) -> float:
-    """ms of the crossing prediction (the predicted centre and k, imm) alone,
-    for n envs at reset."""
-    from dronegates_jax.env import core
-
-    params = dg.EnvParams()
-    _, s = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), n), params)
-    fn = jax.jit(lambda s, p: [x for i, x in enumerate(jax.vmap(core._crossing_prediction, in_axes=(0, None))(
-        s, core._as_jax(p))) if i != 1])  # the true centre (info only) left out, as the timed step drops it
-    jax.block_until_ready(fn(s, params))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(s, params))
-        times.append(time.perf_counter() - t0)
-    return round(1e3 * statistics.median(times), 4)
-
-
-def libcalls(dump: Path) -> dict:
-    """Call sites of LIBCALLS in the object code XLA emitted into ``dump``
-    (relocations naming them, per compiled module whose name has env_step_probe)."""
-    counts = dict.fromkeys(LIBCALLS, 0)
-    objs = sorted(dump.glob("*env_step_probe*.o"))
-    for obj in objs:
-        out = subprocess.run(["objdump", "-r", str(obj)], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            parts = line.split()
-            if len(parts) >= 3:
-                sym = parts[2].split("-")[0].split("+")[0]
-                if sym in counts:
-                    counts[sym] += 1
-    return {"object_files": len(objs), **counts}
+def imm_row(rows: list[dict], n: int, steps: int, repeats: int) -> dict:
+    """The imm row at n envs among ``rows`` (measured already), else measured now."""
+    return next((r for r in rows if r["num_envs"] == n and r["obs_mode"] == "imm"), None) or \
+        measure(n, "imm", steps, repeats)
 
 
 def worker(args) -> None:
@@ -250,114 +168,21 @@ def worker(args) -> None:
     rows = [measure(n, mode, args.steps, args.repeats) for n in args.envs for mode in args.modes]
     out = {"src": _SRC, "rows": rows}
     if args.parts:
-        n = max(args.envs)
-        imm_row = next((r for r in rows if r["num_envs"] == n and r["obs_mode"] == "imm"), None)
-        parts = breakdown(n, args.steps, args.repeats, imm_row, {"median_s": 0.0})
+        internals, n = env_internals(), max(args.envs)
+        parts = _env_parts.breakdown(internals, n, args.steps, args.repeats, imm_row(rows, n, args.steps, args.repeats),
+                                     {"median_s": 0.0})
         parts.pop("point_mass_step_ms")
         # one call on states at reset, outside a scan (so not a part of env_step_ms's sum)
-        parts["crossing_standalone_ms"] = crossing_ms(n, args.repeats)
+        parts["crossing_standalone_ms"] = _env_parts.crossing_ms(internals, n, args.repeats)
         out["breakdown"] = parts
-        out["cost_analysis"] = flops(n)
-        params = dg.EnvParams()
-        keys = jax.random.split(jax.random.PRNGKey(0), n)
-        _, state = jax.jit(jax.vmap(dg.reset, in_axes=(0, None)))(keys, params)
-
-        def env_step_probe(k, s, a, p):
-            return jax.vmap(dg.step, in_axes=(0, 0, 0, None))(k, s, a, p)[:4]
-
-        jax.jit(env_step_probe).lower(keys, state, jnp.zeros((n, 3)), params).compile()
-        out["libcalls"] = libcalls(Path(args.dump))
+        out["cost_analysis"] = _env_parts.flops(internals, n)
+        _env_parts.compile_step_probe(n)
+        out["libcalls"] = _env_parts.libcalls(Path(args.dump))
     Path(args.json).write_text(json.dumps(out))
 
 
-def baseline(args, facts: dict) -> None:
-    """A/B/A/B: REF's step and the working tree's, each in its own process."""
-    ref = subprocess.run(["git", "rev-parse", "--short", args.baseline], capture_output=True, text=True,
-                         cwd=ROOT, check=True).stdout.strip()
-    head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
-                          check=True).stdout.strip()
-    dirty = bool(subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                                text=True, cwd=ROOT).stdout.strip())
-    with tempfile.TemporaryDirectory(prefix="bench_env_baseline_") as tmp:
-        tmp = Path(tmp)
-        src_ref = tmp / "ref"
-        src_ref.mkdir()
-        archive = subprocess.run(["git", "archive", ref, "dronegates_jax"], capture_output=True, cwd=ROOT, check=True)
-        subprocess.run(["tar", "-x", "-C", str(src_ref)], input=archive.stdout, check=True)
-        sides = {"baseline": str(src_ref), "work": str(ROOT)}
-        runs = {name: [] for name in sides}
-        for pair in range(args.pairs):
-            for name, src_dir in sides.items():
-                out = tmp / f"{name}_{pair}.json"
-                cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", "--src", src_dir, "--json", str(out),
-                       "--envs", *map(str, args.envs), "--modes", *args.modes, "--steps", str(args.steps),
-                       "--repeats", str(args.repeats)]
-                env = dict(os.environ)
-                if pair == 0:
-                    dump = tmp / f"dump_{name}"
-                    cmd += ["--parts", "--dump", str(dump)]
-                    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_dump_to={dump}"
-                                        " --xla_dump_hlo_module_re=.*env_step_probe.*").strip()
-                subprocess.run(cmd, check=True, cwd=ROOT, env=env)
-                runs[name].append(json.loads(out.read_text()))
-                r = runs[name][-1]["rows"]
-                print(f"pair {pair + 1}/{args.pairs} {name:8s}: " + ", ".join(
-                    f"{x['obs_mode']} {x['num_envs']}: {x['steps_per_s'] / 1e6:.3f} M/s" for x in r), flush=True)
-    rows = []
-    for i, row in enumerate(runs["work"][0]["rows"]):
-        med = {name: statistics.median(run["rows"][i]["median_s"] for run in runs[name]) for name in runs}
-        cpu = {name: statistics.median(run["rows"][i]["cpu_median_s"] for run in runs[name]) for name in runs}
-        n, steps = row["num_envs"], row["steps"]
-        rows.append({"num_envs": n, "obs_mode": row["obs_mode"], "steps": steps, "repeats": row["repeats"],
-                     "baseline_steps_per_s": round(n * steps / med["baseline"]),
-                     "work_steps_per_s": round(n * steps / med["work"]),
-                     "ratio": round(med["baseline"] / med["work"], 3),
-                     "cpu_ratio": round(cpu["baseline"] / cpu["work"], 3),
-                     "baseline_median_s_per_process": [run["rows"][i]["median_s"] for run in runs["baseline"]],
-                     "work_median_s_per_process": [run["rows"][i]["median_s"] for run in runs["work"]]})
-        print(f"{row['obs_mode']:6s} {n:6d} envs: {ref} {rows[-1]['baseline_steps_per_s'] / 1e6:.3f} M steps/s, "
-              f"working tree {rows[-1]['work_steps_per_s'] / 1e6:.3f} M: {rows[-1]['ratio']:.2f} x "
-              f"(CPU time {rows[-1]['cpu_ratio']:.2f} x)", flush=True)
-    first = {name: runs[name][0] for name in runs}
-    for name in runs:
-        c = first[name]["cost_analysis"]
-        print(f"{name}: breakdown {first[name]['breakdown']}; flops per env step {c['env_step']['flops_per_env_step']:.0f}"
-              f" (IMM {c['imm_step']['flops_per_env_step']:.0f}); library calls {first[name]['libcalls']}", flush=True)
-    path = save_json("bench_env_baseline", {
-        "benchmark": "bench_env --baseline", "command": "python -m benchmarks.bench_env " + " ".join(sys.argv[1:]),
-        "machine": facts, "baseline": ref, "work": head + ("+uncommitted" if dirty else ""), "pairs": args.pairs,
-        "results": rows, "breakdown": {name: first[name]["breakdown"] for name in runs},
-        "cost_analysis": {name: first[name]["cost_analysis"] for name in runs},
-        "libcalls": {name: first[name]["libcalls"] for name in runs}})
-    print(f"saved {path}")
-
-
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--envs", type=int, nargs="+", default=[1, 256, 1024, 8192])
-    ap.add_argument("--modes", nargs="+", default=["none", "imm"], choices=dg.OBS_MODES)
-    ap.add_argument("--steps", type=int, default=200)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--baseline", metavar="REF", help="time the step of commit REF against the working tree's")
-    ap.add_argument("--pairs", type=int, default=5, help="--baseline: A/B pairs of processes")
-    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--src", help=argparse.SUPPRESS)
-    ap.add_argument("--json", help=argparse.SUPPRESS)
-    ap.add_argument("--parts", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--dump", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.worker:
-        return worker(args)
-    facts = machine()
-    print(describe(facts), flush=True)
-    if args.baseline:
-        if argv is None and "--envs" not in sys.argv:
-            args.envs = [1024, 8192]
-        if argv is None and "--steps" not in sys.argv:
-            args.steps = 50
-        if argv is None and "--repeats" not in sys.argv:
-            args.repeats = 3
-        return baseline(args, facts)
+def throughput(args) -> tuple[list[dict], dict[int, dict]]:
+    """The rows at every env count and mode, each beside the point mass measured just before it."""
     rows, reference = [], {}
     for n in args.envs:
         reference[n] = point_mass(n, args.steps, args.repeats)
@@ -371,19 +196,62 @@ def main(argv=None) -> None:
             print(f"{mode:6s} {n:6d} envs: {row['steps_per_s'] / 1e6:8.3f} M steps/s (median), "
                   f"{row['ratio_to_point_mass']:.4f} x the point mass, "
                   f"best {row['best_steps_per_s'] / 1e6:.3f} M, first call {row['first_call_s']:.1f} s", flush=True)
-    n_max = max(args.envs)
-    imm_row = next((r for r in rows if r["num_envs"] == n_max and r["obs_mode"] == "imm"), None)
-    parts = breakdown(n_max, args.steps, args.repeats, imm_row, reference[n_max])
+    return rows, reference
+
+
+def parts_at(n: int, args, rows: list[dict], reference: dict) -> tuple[dict, dict]:
+    """The breakdown and XLA's cost analysis at n envs (the largest batch), printed."""
+    internals = env_internals()
+    parts = _env_parts.breakdown(internals, n, args.steps, args.repeats, imm_row(rows, n, args.steps, args.repeats),
+                                 reference)
     print(f"breakdown at {parts['num_envs']} envs, ms per step: whole env step {parts['env_step_ms']}, "
           f"gate motion {parts['gate_motion_ms']}, IMM {parts['imm_step_ms']}, rest {parts['rest_ms']}; "
           f"point mass {parts['point_mass_step_ms']}", flush=True)
-    cost = flops(n_max)
-    env_rate = cost["env_step"]["flops_per_env_step"] * n_max / (parts["env_step_ms"] * 1e-3)
+    cost = _env_parts.flops(internals, n)
+    env_rate = cost["env_step"]["flops_per_env_step"] * n / (parts["env_step_ms"] * 1e-3)
     cost["env_step_gflops_per_s"] = round(env_rate / 1e9, 2)
-    print(f"XLA's cost analysis at {n_max} envs, per env step: env {cost['env_step']['flops_per_env_step']:.0f} flops "
+    print(f"XLA's cost analysis at {n} envs, per env step: env {cost['env_step']['flops_per_env_step']:.0f} flops "
           f"(IMM {cost['imm_step']['flops_per_env_step']:.0f}), point mass "
           f"{cost['point_mass_step']['flops_per_env_step']:.0f}; the env step runs at {env_rate / 1e9:.1f} GFLOP/s",
           flush=True)
+    return parts, cost
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--envs", type=int, nargs="+", default=[1, 256, 1024, 8192])
+    ap.add_argument("--modes", nargs="+", default=["none", "imm"], choices=dg.OBS_MODES)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--baseline", metavar="REF", help="time the step of commit REF against the working tree's")
+    ap.add_argument("--pairs", type=int, default=5, help="--baseline: A/B pairs of processes")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--src", help=argparse.SUPPRESS)
+    ap.add_argument("--json", help=argparse.SUPPRESS)
+    ap.add_argument("--parts", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--dump", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.baseline and argv is None:  # --baseline's own defaults for the flags not given
+        if "--envs" not in sys.argv:
+            args.envs = [1024, 8192]
+        if "--steps" not in sys.argv:
+            args.steps = 50
+        if "--repeats" not in sys.argv:
+            args.repeats = 3
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.worker:
+        return worker(args)
+    facts = machine()
+    print(describe(facts), flush=True)
+    if args.baseline:
+        return baseline(args, facts)
+    rows, reference = throughput(args)
+    n_max = max(args.envs)
+    parts, cost = parts_at(n_max, args, rows, reference[n_max])
     path = save_json("bench_env", {"benchmark": "bench_env", "command": "python -m benchmarks.bench_env " + " ".join(argv or sys.argv[1:]),
                                    "machine": facts, "results": rows, "reference": list(reference.values()),
                                    "breakdown": parts, "cost_analysis": cost})
