@@ -19,7 +19,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def machine() -> dict:
     """What the figures were measured on: the backend ("cpu", "gpu", "tpu") and
     the devices by kind, so that a GPU figure is labelled as one."""
-    import jax
+    import jax  # JAX only when asked: the scripts importing this module set XLA_FLAGS or start train.py first
 
     return {
         "platform": platform.platform(),

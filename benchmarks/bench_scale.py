@@ -37,9 +37,14 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+import numpy as np
 
 from benchmarks._common import describe, machine, save_json, steady_sps
+from dronegates_jax.cli.common import prepare_jax_env
+from dronegates_jax.runtime import distributed
+from dronegates_jax.runtime.files import read_float_csv, read_json
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def free_port() -> int:
@@ -68,8 +73,7 @@ def run_processes(cmd: list[str], n: int, logs: Path, name: str, cache: str) -> 
 
 
 def train(n: int, args, work: Path, cache: str) -> dict:
-    from dronegates_jax.runtime.files import read_float_csv, read_json
-
+    """train.py as ``n`` processes after a warm-up run of the same shape: its row of figures, printed."""
     # the same programs (their shapes do not depend on the length of a run): fills JAX's cache
     run_processes([str(ROOT / "train.py"), "--num-envs", str(args.num_envs), "--timesteps", "1", "--epochs", "1",
                    "--episodes", "128", "--out", str(work / f"warm{n}")], n, work, f"warm{n}-", cache)
@@ -97,18 +101,13 @@ def sync_worker(argv) -> None:
     ap.add_argument("--pmeans", type=int)
     ap.add_argument("--repeats", type=int)
     ap.add_argument("--out")
-    from dronegates_jax.runtime import distributed
-
     distributed.add_flags(ap)
     args = ap.parse_args(argv)
-    from dronegates_jax.cli.common import prepare_jax_env
-
     prepare_jax_env()
     procs = distributed.start(distributed.check_flags(args))
 
+    # JAX only after prepare_jax_env and distributed.start
     import jax
-    import jax.numpy as jnp
-    import numpy as np
     from jax.flatten_util import ravel_pytree
 
     from dronegates_jax.training.ppo_loop import AXIS, PPOSettings
@@ -154,8 +153,8 @@ def learn_step_ms(spec: dict, num_envs: int, repeats: int) -> dict:
     """A training step's learn program (PPO's minibatch updates, the gradients
     averaged across every process) timed in this run of processes, as PPOLoop
     builds it and, with several processes, with Brax's pytree pmean instead."""
+    # JAX: called in a sync worker, after distributed.start
     import jax
-    import numpy as np
 
     from dronegates_jax._brax import gradients
     from dronegates_jax.wrappers.brax_env import DroneGatesEnv

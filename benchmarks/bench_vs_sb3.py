@@ -24,12 +24,15 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
+import dronegates_jax as dg
 from benchmarks._common import machine, save_json, train_process
+from dronegates_jax.cli.common import prepare_jax_env
 
 
 def sb3_run(env_kwargs: dict, timesteps: int, seed: int) -> dict:
+    """SB3's PPO with Table 2's settings on DroneGates-v0 for ``timesteps``: learn()'s
+    wall seconds, the steps taken and the actor's weights ((W, b) per layer, NumPy)."""
+    # optional dependencies (the bench extra): only this command needs them
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
@@ -53,7 +56,8 @@ def sb3_run(env_kwargs: dict, timesteps: int, seed: int) -> dict:
 
 
 def jax_actor(weights):
-    import jax.numpy as jnp
+    """SB3's deterministic actor as a JAX function: the tanh MLP, its mean action clipped to the box."""
+    import jax.numpy as jnp  # JAX: called after prepare_jax_env
 
     ws = [(jnp.asarray(w), jnp.asarray(b)) for w, b in weights]
 
@@ -73,9 +77,8 @@ def main(argv=None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--episodes", type=int, default=1024)
     args = ap.parse_args(argv)
-    from dronegates_jax.cli.common import prepare_jax_env
-
     prepare_jax_env()
+    # JAX only after prepare_jax_env (these import it)
     import jax
 
     from dronegates_jax.evaluation import rollout as evaluation
@@ -84,11 +87,11 @@ def main(argv=None) -> None:
 
     work = Path(tempfile.mkdtemp(prefix="vs_sb3-"))
     env_kwargs = dict(FAST["env"])
-    params = __import__("dronegates_jax").EnvParams(**env_kwargs)
+    params = dg.EnvParams(**env_kwargs)
     key = jax.random.PRNGKey(10_000 + args.seed)
 
     # ours: the whole process, cold (empty cache) then warm
-    # (warm three times, the median: one process's wall time varies by ~15 % on this VM)
+    # (warm three times, the median: one process's wall time varies by ~15 % on a shared machine)
     ours, warm_runs = {}, []
     for label in ("cold", "warm", "warm", "warm"):
         r = train_process(["--num-envs", "1024", "--timesteps", str(args.timesteps), "--seed", str(args.seed)],

@@ -7,23 +7,23 @@ action clipped to [-1, 1] x 0.15 m/s a 1 s step, reward = the x progress
 (m) - 1 on leaving the box, done on leaving it or past x = 3.5 m (success, the first gate's plane),
 100 steps at most (a Brax EpisodeWrapper). Trained with Brax's own
 ``ppo.train`` (Brax's wrappers, 1,024 envs, the sizes of the notes' timing),
-timed as a whole process by the benchmark that runs it: this machine's speed
-drifts by 3x from hour to hour, so a goal is a ratio to this, measured beside
-it. Prints the success of the final policy (a reference that learns).
+timed as a whole process by the benchmark that runs it: a shared machine's
+speed drifts, so a goal is a ratio to this, measured beside it. Prints the
+success of the final policy (a reference that learns).
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
-
 
 import jax
 import jax.numpy as jnp
 
 from dronegates_jax._brax import Env, State, quiet_stdout
+
+with quiet_stdout():  # Brax's first import prints to stdout
+    from brax.training.agents.ppo import train as ppo
 
 BOX, V_MAX, END_X = jnp.array([10.0, 5.0, 3.0]), jnp.array([0.15, 0.1, 0.1]), 3.5
 
@@ -65,8 +65,6 @@ def main(argv=None) -> None:
     ap.add_argument("--num-envs", type=int, default=1024)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    with quiet_stdout():
-        from brax.training.agents.ppo import train as ppo
     t0 = time.perf_counter()
     _, _, metrics = ppo.train(PointMass(), num_timesteps=args.timesteps, episode_length=100,
                               num_envs=args.num_envs, unroll_length=20, batch_size=256, num_minibatches=8,
