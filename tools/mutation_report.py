@@ -12,10 +12,14 @@ since the program computes the same values).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import json
+import os
+import random
 import re
 import sys
+from importlib import metadata
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,8 +134,6 @@ def targets(which: str = "all") -> dict[str, tuple[str, str]]:
 def sample(chosen: dict[str, tuple[str, str]], n: int) -> list[str]:
     """Up to ``n`` mutants of each module of ``chosen``, drawn at random (seed 0,
     so a later call draws the same ones); every mutant when ``n`` is 0."""
-    import random
-
     out = []
     for module in TARGETS:
         names = sorted(k for k, (m, _) in chosen.items() if m == module)
@@ -151,11 +153,8 @@ def wilson(k: int, n: int, z: float = 1.96) -> list[float]:
 def generate() -> None:
     """mutmut's own first stage (as ``mutmut run`` does it): copy the sources into
     mutants/ and write every mutant beside the original."""
-    import contextlib
-    import os
-
     os.chdir(ROOT)
-    from mutmut import __main__ as mm
+    from mutmut import __main__ as mm  # optional dependency (mutation.sh installs it); imported in the repository root
 
     with contextlib.redirect_stdout(sys.stderr):  # stdout is the list of names
         mm.set_mutant_under_test("mutant_generation")
@@ -215,8 +214,6 @@ def report(seconds: int | None) -> dict:
         scored = m["total"] - m["not_checked"] - m["equivalent"]
         m["score"] = round(m["killed"] / max(scored, 1), 4)
         m["score_95"] = wilson(m["killed"], scored)  # a sample's spread (exact when every mutant ran)
-    from importlib import metadata
-
     return {
         "tool": f"mutmut {metadata.version('mutmut')}", "command": "bash tools/mutation.sh",
         "targets": {"geometry": "every function", "imm": "every function", "env": list(ENV_FUNCTIONS)},

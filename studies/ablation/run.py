@@ -29,12 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-
+import dronegates_jax as dg
 from benchmarks._common import machine, results_writer, train_process
 
 save_results = results_writer(__file__)
-
 
 VARIANTS = {"default": [], "residual": ["--preset", "residual"]}
 SCRIPTED_EPISODES = 1024
@@ -42,9 +40,9 @@ SCRIPTED_EPISODES = 1024
 
 def scripted_cell(scenario: str, mode: str, gate_mult: float) -> dict:
     """The scripted flyer on the course a default run of that cell trains on."""
+    # JAX only here, once the training processes are done (main runs this after them)
     import jax
 
-    import dronegates_jax as dg
     from dronegates_jax.evaluation.scripted import steer_to_prediction
     from dronegates_jax.training.run import TrainConfig
 
@@ -63,7 +61,7 @@ def run_cell(scenario: str, variant: str, mode: str, seed: int, gate_mult: float
              cache: str | None) -> dict:
     args = ["--scenario", scenario, "--obs-mode", mode, "--seed", str(seed), *VARIANTS[variant]]
     if gate_mult != 1.0:
-        base = float(__import__("dronegates_jax").SCENARIOS[scenario].gate_speed_mult)
+        base = float(dg.SCENARIOS[scenario].gate_speed_mult)
         args += ["--gate-speed-mult", str(gate_mult * base)]
     r = train_process(args, work / f"{scenario}-{variant}-{mode}-g{gate_mult}-s{seed}", cache)
     s, rows = r["summary"], r["metrics"]
