@@ -1,10 +1,10 @@
 """How well could any predictor do on the manoeuvre pattern? Reference errors
-beside the filters, on tune_imm.py's windows.
+beside the filters, on tune_imm's windows (studies/tune_imm/windows.py).
 
     python -m studies.manoeuvre_bound.run [--scenario paper] [--gate-mults 1 3] [--windows 512] [--draws 64]
                                          [--particles 4096] [--jitter 0.06 0.006] [--seed 11] [--out NAME]
 
-The windows are tune_imm.py's (``tune_imm.track_states``: a track of the manoeuvre pattern, the filter
+The windows are tune_imm's (``windows.track_states``: a track of the manoeuvre pattern, the filter
 started from one measurement at a random point of it, and at every step j of
 an approach of L in [10, 30] steps the prediction L - j steps ahead compared
 with the true centre at step L). Beside no prediction, the scenario's cv
@@ -66,7 +66,7 @@ import numpy as np
 
 import dronegates_jax as dg
 from benchmarks._common import machine, results_writer
-from studies.tune_imm import run as tune_imm
+from studies.tune_imm import windows
 from dronegates_jax.env import gates as gates_lib
 from dronegates_jax.env.core import filter_config
 
@@ -88,7 +88,7 @@ def conditional_mean_errors(p: dg.EnvParams, states, L, key, draws: int, timer_k
     """Mean distance (n,) between the mean of ``draws`` futures from each
     step's state and the true centre at step L."""
     law = jnp.asarray(remaining_law(p))
-    W = tune_imm.WINDOW
+    W = windows.WINDOW
 
     def future(g, h, k):
         k_seed, k_timer = jax.random.split(k)
@@ -103,13 +103,13 @@ def conditional_mean_errors(p: dg.EnvParams, states, L, key, draws: int, timer_k
         return jax.vmap(lambda g, hj, kj: jnp.mean(jax.vmap(lambda kk: future(g, hj, kk))(kj), 0))(w, h, keys)
 
     pred = jax.jit(jax.vmap(one_window))(states, L, jax.random.split(key, L.shape[0]))
-    return tune_imm.crossing_errors(pred, states.pos, L)
+    return windows.crossing_errors(pred, states.pos, L)
 
 
 def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, jitter: tuple[float, float]):
     """Mean distance (n,) between the particle filter's prediction at each step
     j < L of a window and the true centre at step L (module docstring)."""
-    N, W = particles, tune_imm.WINDOW
+    N, W = particles, windows.WINDOW
     probs = np.zeros(len(dg.PATTERNS), np.float32)
     probs[MANOEUVRE] = 1.0
     pp = p.replace(pattern_probs=probs)
@@ -120,7 +120,7 @@ def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, ji
     def prior_one(k):  # the state after 1..PRE+1 steps of a fresh track, where track_states starts its windows
         k_course, k_start, k_seed = jax.random.split(k, 3)
         g = jax.tree.map(lambda a: a[0], gates_lib.sample(k_course, pp))
-        g = jax.lax.fori_loop(0, jax.random.randint(k_start, (), 1, tune_imm.PRE + 2),
+        g = jax.lax.fori_loop(0, jax.random.randint(k_start, (), 1, windows.PRE + 2),
                               lambda _, x: gates_lib.step_one(x, pp), g)
         return g.replace(seed=jax.random.bits(k_seed, (), jnp.uint32))
 
@@ -155,7 +155,7 @@ def particle_errors(p: dg.EnvParams, z, valid, truth, L, key, particles: int, ji
         return jax.lax.scan(body, (parts, jnp.full(N, -jnp.log(N))), xs)[1]
 
     pred = jax.jit(jax.vmap(window))(jax.random.split(key, L.shape[0]), z, valid, L)
-    return tune_imm.crossing_errors(pred, truth, L)
+    return windows.crossing_errors(pred, truth, L)
 
 
 def main(argv=None) -> None:
@@ -178,12 +178,12 @@ def main(argv=None) -> None:
     for g in args.gate_mults:
         params = base.replace(gate_speed_mult=g * float(base.gate_speed_mult))
         key = jax.random.fold_in(jax.random.PRNGKey(args.seed), int(10 * g))
-        states, z, valid, L = tune_imm.track_states(params, key, args.windows, MANOEUVRE)
+        states, z, valid, L = windows.track_states(params, key, args.windows, MANOEUVRE)
         truth = states.pos
-        err = {"none": tune_imm.window_errors(None, params, z, valid, truth, L)[0]}
+        err = {"none": windows.window_errors(None, params, z, valid, truth, L)[0]}
         for mode in ("cv", "imm"):
             pm = params.replace(obs_mode=mode)
-            err[mode] = jax.jit(tune_imm.window_errors)(filter_config(pm), pm, z, valid, truth, L)[0]
+            err[mode] = jax.jit(windows.window_errors)(filter_config(pm), pm, z, valid, truth, L)[0]
         k_bound = jax.random.fold_in(key, 1)
         err["state_no_timer"] = conditional_mean_errors(params, states, L, k_bound, args.draws, timer_known=False)
         err["state"] = conditional_mean_errors(params, states, L, k_bound, args.draws, timer_known=True)
