@@ -23,8 +23,6 @@ import resource
 import statistics
 import sys
 import time
-from pathlib import Path
-
 
 import jax
 import jax.numpy as jnp
@@ -33,7 +31,7 @@ import numpy as np
 from benchmarks._common import machine, save_json
 from dronegates_jax.training import run as T
 from dronegates_jax.wrappers.brax_env import DroneGatesEnv
-from dronegates_jax.training.ppo_loop import AXIS, PPOSettings
+from dronegates_jax.training.ppo_loop import AXIS
 
 VARIANTS = {"xla_defaults": None, "cpu_compiler_options": T.CPU_COMPILER_OPTIONS}
 

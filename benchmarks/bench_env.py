@@ -47,13 +47,6 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-ROOT = Path(__file__).resolve().parents[1]
-# --src DIR (a --baseline worker): the package folder it times (another commit's, or the working tree's),
-# recorded in its JSON. NOTE: nothing puts DIR on sys.path (the scripts make no sys.path edits), and
-# _env_baseline starts the worker as a script path, under which `benchmarks` does not import: --baseline
-# needs its worker started so that DIR's package and this folder's benchmarks/ both import.
-_SRC = sys.argv[sys.argv.index("--src") + 1] if "--src" in sys.argv else str(ROOT)
-
 import jax
 import jax.numpy as jnp
 
@@ -61,6 +54,13 @@ import dronegates_jax as dg
 from benchmarks import _env_parts
 from benchmarks._common import describe, machine, save_json
 from benchmarks._env_baseline import baseline
+
+ROOT = Path(__file__).resolve().parents[1]
+# --src DIR (a --baseline worker): the package folder it times (another commit's, or the working tree's),
+# recorded in its JSON. NOTE: nothing puts DIR on sys.path (the scripts make no sys.path edits), and
+# _env_baseline starts the worker as a script path, under which `benchmarks` does not import: --baseline
+# needs its worker started so that DIR's package and this folder's benchmarks/ both import.
+_SRC = sys.argv[sys.argv.index("--src") + 1] if "--src" in sys.argv else str(ROOT)
 
 
 def env_internals() -> SimpleNamespace:

@@ -21,8 +21,8 @@
   pytree (one all-reduce per parameter array) and of the normaliser's psum;
   then a training step's learn program (collect's data, timed alone) as
   PPOLoop builds it, with Brax's pytree pmean instead, and as one process.
-No speed-up is expected from several processes on 2 cores: the point is a
-correct, measured path. Saves benchmarks/results/bench_scale.json.
+No speed-up is expected from several processes sharing a few CPU cores: the
+point is a correct, measured path. Saves benchmarks/results/bench_scale.json.
 """
 
 from __future__ import annotations

@@ -29,11 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-
 from benchmarks._common import machine, point_mass_process, save_json
 from dronegates_jax.cli.common import prepare_jax_env  # JAX-free: JAX starts in in_process
 
+ROOT = Path(__file__).resolve().parents[1]
 MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
 
 

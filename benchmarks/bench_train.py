@@ -32,8 +32,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
 from benchmarks._common import RESULTS, describe, machine, point_mass_process, save_json, steady_sps, train_process
 from dronegates_jax.runtime.files import read_json  # JAX-free: this process starts no JAX until the end
 

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
-
 
 import jax
 import numpy as np

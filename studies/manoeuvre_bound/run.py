@@ -57,8 +57,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
-
 
 import jax
 import jax.numpy as jnp
