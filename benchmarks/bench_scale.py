@@ -191,9 +191,11 @@ def learn_step_ms(spec: dict, num_envs: int, repeats: int) -> dict:
 
 
 def sync(args, work: Path, cache: str) -> dict:
+    """The gradient-sync figures: sync workers as --processes processes, then as one (its learn step), printed."""
     def worker(n: int) -> dict:
         out = work / f"sync{n}.json"
-        cmd = [str(Path(__file__).resolve()), "--sync-worker", "--num-envs", str(args.num_envs), "--pmeans",
+        # as a module from the repository root (run_processes' cwd), so that benchmarks/ imports
+        cmd = ["-m", "benchmarks.bench_scale", "--sync-worker", "--num-envs", str(args.num_envs), "--pmeans",
                str(args.pmeans), "--repeats", "5", "--out", str(out)]
         run_processes(cmd, n, work, f"sync{n}-", cache)
         return json.loads(out.read_text())
