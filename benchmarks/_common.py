@@ -10,7 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.runtime.files import read_float_csv, read_json, write_json
+try:
+    from dronegates_jax.runtime.files import read_float_csv, read_json, write_json
+except ImportError:  # an older commit's flat package, which bench_env --baseline may time
+    from dronegates_jax.io import read_float_csv, read_json, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -19,7 +22,7 @@ RESULTS = Path(__file__).resolve().parent / "results"
 def machine() -> dict:
     """What the figures were measured on: the backend ("cpu", "gpu", "tpu") and
     the devices by kind, so that a GPU figure is labelled as one."""
-    import jax
+    import jax  # JAX only when asked: the scripts importing this module set XLA_FLAGS or start train.py first
 
     return {
         "platform": platform.platform(),
