@@ -7,7 +7,7 @@ observation mode, the scripted controller (``scripted.steer_to_prediction``,
 reading only the observation) flies ``--episodes`` fresh episodes through
 ``dg.reset``/``dg.step``. For each gate the drone reached (passed or hit), the
 error is the distance between the predicted centre in each observation of
-the approach (obs[10:12], every step while that gate was active) and the
+the approach (the PREDICTED_GATE slots, every step while that gate was active) and the
 gate's true centre when the drone actually crossed its plane (interpolated
 within the crossing step); the figure is the mean over approach steps and
 gates. Also the mean mode probability of each filter model over the same
