@@ -12,7 +12,7 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING, Any
 
-from dronegates_jax.training.ppo_loop import PPOSettings
+from dronegates_jax.training.ppo_settings import PPOSettings
 from dronegates_jax.training.train_config import TrainConfig
 
 if TYPE_CHECKING:

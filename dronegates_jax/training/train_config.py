@@ -13,7 +13,7 @@ from dronegates_jax.config.course import build_course
 from dronegates_jax.training.curriculum import check_curriculum_spec
 from dronegates_jax.policy.networks import check_network_spec
 from dronegates_jax.params import OBS_MODES, EnvParams
-from dronegates_jax.training.ppo_loop import PPOSettings
+from dronegates_jax.training.ppo_settings import PPOSettings
 from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS
 from dronegates_jax.env.scenarios import SCENARIOS
 
@@ -50,6 +50,19 @@ class TrainConfig:
     def resolved(self) -> dict[str, Any]:
         """The preset's settings with the batch geometry worked out for num_envs,
         checked against what Brax can split."""
+        self._check_flags()
+        p = self._preset_settings()
+        self._batch_geometry(p)
+        try:
+            PPOSettings.from_spec(p)  # the PPO settings check themselves
+            check_network_spec(p)
+            check_curriculum_spec(p, self.env_params(p))
+        except (TypeError, ValueError) as err:
+            raise ConfigError(str(err)) from None
+        return p
+
+    def _check_flags(self) -> None:
+        """The names and counts a command line sets, each on its own."""
         if self.preset not in PRESETS:
             raise ConfigError(f"--preset {self.preset!r} is unknown; use one of {', '.join(PRESETS)}")
         if self.scenario not in SCENARIOS:
@@ -71,6 +84,10 @@ class TrainConfig:
             raise ConfigError(f"--num-envs {self.num_envs} must be a multiple of {where}")
         if self.num_epochs < 1 or self.eval_episodes < 1 or self.snapshots < 0:
             raise ConfigError("num_epochs and eval_episodes must be >= 1 and snapshots >= 0")
+
+    def _preset_settings(self) -> dict[str, Any]:
+        """The preset's settings with the overrides (``env``: merged), checked:
+        known names, a valid course, whole-number batch settings."""
         p = {k: v for k, v in PRESETS[self.preset].items()}
         unknown = set(self.overrides) - set(p) - {"unroll_length", "num_minibatches", "batch_size"}
         if unknown:
@@ -86,7 +103,13 @@ class TrainConfig:
         for k in ("rollout_transitions", "minibatch_transitions", "unroll_length", "num_minibatches"):
             if k in p and (isinstance(p[k], bool) or not isinstance(p[k], int) or p[k] < 1):
                 raise ConfigError(f"{k} must be a whole number >= 1, got {p[k]}")
-        n = self.num_envs
+        return p
+
+    def _batch_geometry(self, p: dict[str, Any]) -> None:
+        """Sets ``p``'s unroll_length, batch_size and num_minibatches for
+        num_envs (the paper preset's from its transition counts), checked
+        against the envs of every device."""
+        n, devices = self.num_envs, self.devices * self.processes
         if "rollout_transitions" in p:  # paper: n_steps-based geometry
             unroll = max(1, p.pop("rollout_transitions") // n)
             per_mb = p.pop("minibatch_transitions")
@@ -111,13 +134,6 @@ class TrainConfig:
             raise ConfigError(f"--num-envs {n} on {devices} devices gives {n // devices} envs per device, "
                               f"which do not split into {p['num_minibatches']} minibatches; use a multiple of "
                               f"{p['num_minibatches'] * devices}")
-        try:
-            PPOSettings.from_spec(p)  # the PPO settings check themselves
-            check_network_spec(p)
-            check_curriculum_spec(p, self.env_params(p))
-        except (TypeError, ValueError) as err:
-            raise ConfigError(str(err)) from None
-        return p
 
     def env_params(self, spec: dict[str, Any] | None = None) -> EnvParams:
         """The course the run trains on, validated (ValueError): the scenario,
