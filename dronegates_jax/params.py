@@ -1,8 +1,11 @@
 """EnvParams: every number of the course a user may sweep, as a frozen pytree.
 
 All numeric fields are pytree leaves, so ``jax.vmap`` can map over any of them
-(e.g. a grid of speed multipliers) and changing one never recompiles. Only
-``obs_mode`` is static; the number of gates is the length of ``gate_x``.
+(e.g. a grid of speed multipliers) and changing one never recompiles. The
+static fields (``obs_mode``, ``horizon_mode``, ``imm_models``,
+``imm_prediction``) fix the program; the number of gates is the length of
+``gate_x``. ``validate()`` checks every value outside jit (ValueError, one
+line naming the field).
 
 Units: metres, seconds, metres per second. Axes: x is the course direction
 (gates have their axis along x), y lateral, z vertical; the box spans
@@ -125,79 +128,104 @@ class EnvParams:
     def validate(self) -> "EnvParams":
         """Checks the values (outside jit) and returns self; raises ValueError
         with a one-line message naming the field and what to change."""
-        if self.obs_mode not in OBS_MODES:
-            _bad(f"obs_mode={self.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
-        if self.horizon_mode not in HORIZON_MODES:
-            _bad(f"horizon_mode={self.horizon_mode!r} is unknown; use one of {', '.join(HORIZON_MODES)}")
-        if self.imm_prediction not in PREDICTIONS:
-            _bad(f"imm_prediction={self.imm_prediction!r} is unknown; use one of {', '.join(PREDICTIONS)}")
-        models = tuple(self.imm_models)
-        if not models or any(m not in FILTER_MODELS for m in models):
-            _bad(f"imm_models={list(models)} must name at least one of {', '.join(FILTER_MODELS)}")
-        M = len(models)
+        models = _check_static(self)
         v = {f.name: np.asarray(getattr(self, f.name), np.float64)
              for f in dataclasses.fields(self) if f.metadata.get("pytree_node", True)}
-        for name, arr in v.items():
-            if not np.all(np.isfinite(arr)):
-                _bad(f"{name} must be finite, got {arr.tolist()}")
-        shapes = {"box_size": (3,), "spawn_low": (3,), "spawn_high": (3,), "v_max": (3,),
-                  "pattern_probs": (len(PATTERNS),), "imm_transition": (M, M), "imm_q": (M,), "imm_rates": (M,),
-                  "imm_init_std": (3,), "sinusoid_amp": (2,), "circle_radius": (2,),
-                  "manoeuvre_interval": (2,)}
-        for name, shape in shapes.items():
-            if v[name].shape != shape:
-                _bad(f"{name} must have shape {shape}, got {v[name].shape}")
-        if v["gate_x"].ndim != 1 or v["gate_x"].size < 1:
-            _bad(f"gate_x must be a 1-D list of at least one gate x position, got {v['gate_x'].tolist()}")
-        box = v["box_size"]
-        positive = ["box_size", "v_max", "drone_speed_mult", "dt", "max_steps", "gate_radius",
-                    "max_horizon", "imm_init_std", "max_accel", "max_jerk_rms",
-                    "sinusoid_amp", "circle_radius", "manoeuvre_interval"]
-        for name in positive:
-            if np.any(v[name] <= 0):
-                _bad(f"{name} must be > 0, got {v[name].tolist()}")
-        for name in ["gate_speed", "gate_speed_mult", "meas_noise_std", "imm_q", "cv_q", "imm_rates"]:
-            if np.any(v[name] < 0):
-                _bad(f"{name} must be >= 0, got {v[name].tolist()}")
-        if v["max_horizon"] > HORIZON_GRID - 1:
-            _bad(f"max_horizon={float(v['max_horizon'])} must be at most {HORIZON_GRID - 1} steps")
-        if v["max_steps"] != math.floor(v["max_steps"]):
-            _bad(f"max_steps must be a whole number, got {v['max_steps']}")
-        if np.any(v["spawn_low"] < 0) or np.any(v["spawn_high"] > box) or np.any(v["spawn_low"] > v["spawn_high"]):
-            _bad(f"spawn area {v['spawn_low'].tolist()}..{v['spawn_high'].tolist()} must lie inside "
-                 f"the box 0..{box.tolist()} with spawn_low <= spawn_high")
-        r = float(v["gate_radius"])
-        if 2 * r >= min(box[1], box[2]):
-            _bad(f"gate_radius={r} m leaves no room for a gate in a {box[1]} x {box[2]} m cross-section; "
-                 "make it smaller than half the box's y and z sizes")
-        gx = v["gate_x"]
-        if np.any(gx <= v["spawn_high"][0]) or np.any(gx >= v["end_x"]) or np.any(np.diff(gx) <= 0):
-            _bad(f"gate_x={gx.tolist()} must be increasing and lie between the spawn area's end "
-                 f"(x={v['spawn_high'][0]}) and end_x={float(v['end_x'])}")
-        if not 0 < v["end_x"] <= box[0]:
-            _bad(f"end_x={float(v['end_x'])} must lie inside the box (0, {box[0]}]")
-        p = v["pattern_probs"]
-        if np.any(p < 0) or abs(p.sum() - 1) > 1e-4:
-            _bad(f"pattern_probs={p.tolist()} must be >= 0 and sum to 1 (order: {', '.join(PATTERNS)})")
-        rated = [m for m, r in zip(models, v["imm_rates"]) if m == "harmonic" and r <= 0]
-        if rated:
-            _bad(f"imm_rates must be > 0 for the harmonic model, got {v['imm_rates'].tolist()}")
-        t = v["imm_transition"]
-        if np.any(t < 0) or np.any(np.abs(t.sum(axis=1) - 1) > 1e-4):
-            _bad(f"imm_transition={t.tolist()} must be >= 0 with each row (from-model) summing to 1")
-        if not 0 <= v["meas_dropout"] < 1:
-            _bad(f"meas_dropout={float(v['meas_dropout'])} must be in [0, 1)")
-        if v["shaping_lateral"] < 0 or not 0 < v["shaping_gamma"] <= 1:
-            _bad(f"shaping_lateral={float(v['shaping_lateral'])} must be >= 0 and shaping_gamma="
-                 f"{float(v['shaping_gamma'])} in (0, 1]")
-        if not -1 <= v["forward_cos_min"] < 1:
-            _bad(f"forward_cos_min={float(v['forward_cos_min'])} must be in [-1, 1)")
-        for name in ["sinusoid_amp", "circle_radius", "manoeuvre_interval"]:
-            if v[name][0] > v[name][1]:
-                _bad(f"{name}={v[name].tolist()} must be a (low, high) range with low <= high")
-        if v["check_feasibility"] not in (0.0, 1.0):
-            _bad(f"check_feasibility must be 0 or 1, got {float(v['check_feasibility'])}")
+        _check_shapes(v, len(models))
+        _check_signs(v)
+        _check_geometry(v)
+        _check_distributions(v, models)
         return self
+
+
+def _check_static(params: EnvParams) -> tuple[str, ...]:
+    """The static fields name known modes and models; returns the filter models."""
+    if params.obs_mode not in OBS_MODES:
+        _bad(f"obs_mode={params.obs_mode!r} is unknown; use one of {', '.join(OBS_MODES)}")
+    if params.horizon_mode not in HORIZON_MODES:
+        _bad(f"horizon_mode={params.horizon_mode!r} is unknown; use one of {', '.join(HORIZON_MODES)}")
+    if params.imm_prediction not in PREDICTIONS:
+        _bad(f"imm_prediction={params.imm_prediction!r} is unknown; use one of {', '.join(PREDICTIONS)}")
+    models = tuple(params.imm_models)
+    if not models or any(m not in FILTER_MODELS for m in models):
+        _bad(f"imm_models={list(models)} must name at least one of {', '.join(FILTER_MODELS)}")
+    return models
+
+
+def _check_shapes(v: dict[str, np.ndarray], M: int) -> None:
+    """Every leaf ``v[name]`` (float64) is finite and has its shape (``M`` filter models)."""
+    for name, arr in v.items():
+        if not np.all(np.isfinite(arr)):
+            _bad(f"{name} must be finite, got {arr.tolist()}")
+    shapes = {"box_size": (3,), "spawn_low": (3,), "spawn_high": (3,), "v_max": (3,),
+              "pattern_probs": (len(PATTERNS),), "imm_transition": (M, M), "imm_q": (M,), "imm_rates": (M,),
+              "imm_init_std": (3,), "sinusoid_amp": (2,), "circle_radius": (2,),
+              "manoeuvre_interval": (2,)}
+    for name, shape in shapes.items():
+        if v[name].shape != shape:
+            _bad(f"{name} must have shape {shape}, got {v[name].shape}")
+    if v["gate_x"].ndim != 1 or v["gate_x"].size < 1:
+        _bad(f"gate_x must be a 1-D list of at least one gate x position, got {v['gate_x'].tolist()}")
+
+
+def _check_signs(v: dict[str, np.ndarray]) -> None:
+    """Sizes, speeds and rates are positive or non-negative; step counts whole and in range."""
+    positive = ["box_size", "v_max", "drone_speed_mult", "dt", "max_steps", "gate_radius",
+                "max_horizon", "imm_init_std", "max_accel", "max_jerk_rms",
+                "sinusoid_amp", "circle_radius", "manoeuvre_interval"]
+    for name in positive:
+        if np.any(v[name] <= 0):
+            _bad(f"{name} must be > 0, got {v[name].tolist()}")
+    for name in ["gate_speed", "gate_speed_mult", "meas_noise_std", "imm_q", "cv_q", "imm_rates"]:
+        if np.any(v[name] < 0):
+            _bad(f"{name} must be >= 0, got {v[name].tolist()}")
+    if v["max_horizon"] > HORIZON_GRID - 1:
+        _bad(f"max_horizon={float(v['max_horizon'])} must be at most {HORIZON_GRID - 1} steps")
+    if v["max_steps"] != math.floor(v["max_steps"]):
+        _bad(f"max_steps must be a whole number, got {v['max_steps']}")
+
+
+def _check_geometry(v: dict[str, np.ndarray]) -> None:
+    """The spawn area, the gates and the end line fit in the box, in course order."""
+    box = v["box_size"]
+    if np.any(v["spawn_low"] < 0) or np.any(v["spawn_high"] > box) or np.any(v["spawn_low"] > v["spawn_high"]):
+        _bad(f"spawn area {v['spawn_low'].tolist()}..{v['spawn_high'].tolist()} must lie inside "
+             f"the box 0..{box.tolist()} with spawn_low <= spawn_high")
+    r = float(v["gate_radius"])
+    if 2 * r >= min(box[1], box[2]):
+        _bad(f"gate_radius={r} m leaves no room for a gate in a {box[1]} x {box[2]} m cross-section; "
+             "make it smaller than half the box's y and z sizes")
+    gx = v["gate_x"]
+    if np.any(gx <= v["spawn_high"][0]) or np.any(gx >= v["end_x"]) or np.any(np.diff(gx) <= 0):
+        _bad(f"gate_x={gx.tolist()} must be increasing and lie between the spawn area's end "
+             f"(x={v['spawn_high'][0]}) and end_x={float(v['end_x'])}")
+    if not 0 < v["end_x"] <= box[0]:
+        _bad(f"end_x={float(v['end_x'])} must lie inside the box (0, {box[0]}]")
+
+
+def _check_distributions(v: dict[str, np.ndarray], models: tuple[str, ...]) -> None:
+    """Probabilities, fractions, (low, high) ranges and flags lie in their intervals."""
+    p = v["pattern_probs"]
+    if np.any(p < 0) or abs(p.sum() - 1) > 1e-4:
+        _bad(f"pattern_probs={p.tolist()} must be >= 0 and sum to 1 (order: {', '.join(PATTERNS)})")
+    rated = [m for m, r in zip(models, v["imm_rates"]) if m == "harmonic" and r <= 0]
+    if rated:
+        _bad(f"imm_rates must be > 0 for the harmonic model, got {v['imm_rates'].tolist()}")
+    t = v["imm_transition"]
+    if np.any(t < 0) or np.any(np.abs(t.sum(axis=1) - 1) > 1e-4):
+        _bad(f"imm_transition={t.tolist()} must be >= 0 with each row (from-model) summing to 1")
+    if not 0 <= v["meas_dropout"] < 1:
+        _bad(f"meas_dropout={float(v['meas_dropout'])} must be in [0, 1)")
+    if v["shaping_lateral"] < 0 or not 0 < v["shaping_gamma"] <= 1:
+        _bad(f"shaping_lateral={float(v['shaping_lateral'])} must be >= 0 and shaping_gamma="
+             f"{float(v['shaping_gamma'])} in (0, 1]")
+    if not -1 <= v["forward_cos_min"] < 1:
+        _bad(f"forward_cos_min={float(v['forward_cos_min'])} must be in [-1, 1)")
+    for name in ["sinusoid_amp", "circle_radius", "manoeuvre_interval"]:
+        if v[name][0] > v[name][1]:
+            _bad(f"{name}={v[name].tolist()} must be a (low, high) range with low <= high")
+    if v["check_feasibility"] not in (0.0, 1.0):
+        _bad(f"check_feasibility must be 0 or 1, got {float(v['check_feasibility'])}")
 
 
 def is_static(name: str) -> bool:
