@@ -51,7 +51,7 @@ class Checkpoints:
         self.last_step: int | None = None  # the env-step count of the last checkpoint written
         self.writer = None
         if tensorboard:
-            from tensorboardX import SummaryWriter
+            from tensorboardX import SummaryWriter  # only with --tensorboard: optional, not a declared dependency
 
             self.writer = SummaryWriter(str(out / "tensorboard"))
 

@@ -7,11 +7,14 @@ trainer_state.msgpack) into the TrainConfig it was trained with and a
 from __future__ import annotations
 
 import dataclasses
+import tempfile
 from pathlib import Path
 from typing import Any
 
+import msgpack
 from flax import serialization
 
+from dronegates_jax.runtime.distributed import agree, broadcast_bytes, processes
 from dronegates_jax.runtime.files import read_float_csv
 from dronegates_jax.params import EnvParams
 from dronegates_jax.storage.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SUMMARY_FILE, TRAINER_FILE, RunError,
@@ -78,12 +81,6 @@ def shared_resume_point(path: str | Path) -> tuple[TrainConfig, Resume]:
     its one line (``distributed.agree``; exit 2); it then sends the files it
     read to the others, which read the same from a private copy, so no other
     host needs a copy of the run folder."""
-    import tempfile
-
-    import msgpack
-
-    from dronegates_jax.runtime.distributed import agree, broadcast_bytes, processes
-
     point, problem = None, None
     if processes().writer:
         try:

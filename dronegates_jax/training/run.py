@@ -7,16 +7,19 @@ atomically, so an interrupted run is loadable and resumable (resume.py); at
 the end summary.json (fresh evaluation episodes) and training_curve.png
 (Figure 5's style).
 
-The pieces, one idea a module: presets.py (the presets), train_config.py
-(TrainConfig, its checks, the course), run_plan.py (epochs and steps),
-compilation.py (XLA options, the caches), ppo_loop.py and networks.py (Brax's
-PPO), evaluator.py (the probe and the final evaluation), epochs.py (the epoch
-pipeline), checkpoints.py, resume.py. Their public names are re-exported here.
+The pieces, one idea a module: config/presets.py (the presets),
+train_config.py (TrainConfig, its checks, the course), run_plan.py (epochs and
+steps), runtime/compilation.py (XLA options, the caches), ppo_loop.py and
+policy/networks.py (Brax's PPO), evaluation/programs.py (the probe and the
+final evaluation), epochs.py (the epoch pipeline), checkpoints.py, resume.py.
+Their public names are re-exported here.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
+import resource
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -55,6 +58,20 @@ class TrainResult:
     params: Any  # (normaliser, policy, value), as in policy.msgpack
     spec: dict[str, Any]  # the resolved preset
     env_params: EnvParams
+
+
+@dataclasses.dataclass(frozen=True)
+class _Run:
+    """A run under way, as its end (``_finish``) needs it: the folder it
+    writes, what it was asked for, its plan, its compile setup, the course and
+    when it began (time.perf_counter())."""
+
+    out: Path
+    config: TrainConfig
+    plan: RunPlan
+    setup: CompileSetup
+    env_params: EnvParams
+    t_start: float
 
 
 def make_loop(spec: dict[str, Any], env, num_envs: int, devices: int, training_steps_per_epoch: int,
@@ -119,8 +136,8 @@ def train(config: TrainConfig, out: str | Path, progress: Callable[[Progress], N
                                setup.options)
     pipeline = EpochPipeline(loop, checkpoints, probe, env_params, jax.random.PRNGKey(20_000 + config.seed), t_start)
     params, interrupted = pipeline.run(loop_state, plan.epochs)
-    summary = _finish(out, config, plan, setup, probe, env_params, checkpoints, continuations, params, interrupted,
-                      t_start)
+    run = _Run(out=out, config=config, plan=plan, setup=setup, env_params=env_params, t_start=t_start)
+    summary = _finish(run, probe, checkpoints, continuations, params, interrupted)
     return TrainResult(summary=summary, params=params, spec=spec, env_params=env_params)
 
 
@@ -165,11 +182,12 @@ def _write_config(out: Path, config: TrainConfig, spec: dict[str, Any], env_para
     })
 
 
-def _finish(out: Path, config: TrainConfig, plan: RunPlan, setup: CompileSetup, probe, env_params: EnvParams,
-            checkpoints: Checkpoints | None, continuations: list, params, interrupted: bool, t_start: float) -> dict:
+def _finish(run: _Run, probe, checkpoints: Checkpoints | None, continuations: list, params,
+            interrupted: bool) -> dict:
     """Writes metrics.csv, the training curve and summary.json (with the final
     evaluation unless ``interrupted``, then re-raises KeyboardInterrupt);
     without ``checkpoints`` (a process but the first) writes nothing."""
+    out, config, plan, setup, t_start = run.out, run.config, run.plan, run.setup, run.t_start
     train_seconds = time.perf_counter() - t_start
     if checkpoints is None:  # a process but the first: process 0 evaluates and writes the run folder
         if interrupted:
@@ -187,10 +205,11 @@ def _finish(out: Path, config: TrainConfig, plan: RunPlan, setup: CompileSetup, 
         # in training, in chunks of the probe's shape (one program), queued to
         # run while the training curve is drawn.
         t_eval = time.perf_counter()
-        chunks = dispatch_evaluation(probe, params, env_params, jax.random.PRNGKey(10_000 + config.seed),
+        chunks = dispatch_evaluation(probe, params, run.env_params, jax.random.PRNGKey(10_000 + config.seed),
                                      config.eval_episodes)
         eval_seconds = time.perf_counter() - t_eval
     if checkpoints.rows:
+        # matplotlib only when a curve is drawn: start-up time (epochs.py imports it beside the first epoch)
         from dronegates_jax.viz import plots
 
         plots.training_curve(checkpoints.rows, out / "training_curve.png")
@@ -215,12 +234,8 @@ def _finish(out: Path, config: TrainConfig, plan: RunPlan, setup: CompileSetup, 
 
 
 def _peak_rss_mb() -> float:
-    import resource
-
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # KiB on Linux
 
 
 def _versions() -> dict[str, str]:
-    from importlib.metadata import version
-
-    return {name: version(name) for name in ("jax", "jaxlib", "brax", "flax", "optax")}
+    return {name: importlib.metadata.version(name) for name in ("jax", "jaxlib", "brax", "flax", "optax")}
