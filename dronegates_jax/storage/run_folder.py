@@ -1,10 +1,10 @@
 """A run folder on disk: the parameter file (flax msgpack, never a pickle),
 config.json's env parameters, and ``load_run``.
 
-Layout (what ``training.train`` writes):
+Layout (what ``training.run.train`` writes):
   config.json            everything needed to rebuild the env and the network
   policy.msgpack         (normaliser, policy, value) parameters
-  trainer_state.msgpack  the whole PPO state after the last epoch (see ppo_loop.py)
+  trainer_state.msgpack  the whole PPO state after the last epoch (see training/ppo_state.py)
   snapshots/             policy.msgpack at a few intermediate steps (Figure 7)
   metrics.csv, summary.json, training_curve.png
 Loading reads JSON and msgpack only, and checks every parameter's shape

@@ -1,2 +1,3 @@
-"""Brax PPO on the course: settings and loop, the run (``run.train``), its plan, epochs,
-checkpoints, resume and the optional curriculum."""
+"""Brax PPO on the course: the PPO loop (ppo_loop) and its parts (ppo_settings,
+ppo_state, ppo_rollout, ppo_update), the run (``run.train``) with its config,
+plan, epochs, checkpoints, resume and the optional curriculum."""

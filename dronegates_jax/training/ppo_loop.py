@@ -50,19 +50,20 @@ __all__ = ["AXIS", "LEARNING_RATE_SCHEDULES", "LoopOptions", "LoopState", "PPOLo
 class LoopOptions:
     """What a PPOLoop may be given beyond its settings and layout, by name.
 
-    ``anneal_env_steps``: the run's planned env steps; a linear learning rate
-    falls from ``learning_rate`` to 0 over them and stays 0 beyond. ``course_schedule`` (a curriculum, curriculum.py) maps the
-    env-step count (a float32 scalar) to course values; each rollout starts by
-    writing them into every env's ``info["course"]`` (the env's reset must
-    create that dict). With ``programs`` (a ProgramCache) the initialisation,
-    the reset, collect and learn are compiled through it at their first call,
-    so a later process with the same settings loads them instead of tracing
-    them; ``description`` then says what the env and the network factory bake
-    in (JSON-able: the preset and env parameters), the loop adds its own
-    settings. ``compiler_options`` (XLA's) are used for the compiles of the
-    initialisation, the reset and collect: the programs that step the envs,
-    where XLA's compile is most of the cost; learn, where most of the run time
-    goes, keeps XLA's defaults."""
+    anneal_env_steps: the run's planned env steps; a linear learning rate
+        falls from ``learning_rate`` to 0 over them and stays 0 beyond.
+    course_schedule: a curriculum (curriculum.py), the env-step count (a
+        float32 scalar) -> course values; each rollout starts by writing them
+        into every env's ``info["course"]`` (the env's reset must create it).
+    programs: a ProgramCache that the initialisation, the reset, collect and
+        learn are compiled through at their first call, so a later process
+        with the same settings loads them instead of tracing them.
+    description: with ``programs``, what the env and the network factory bake
+        in (JSON-able: the preset and env parameters); the loop adds its own.
+    compiler_options: XLA's, for the compiles of the initialisation, the reset
+        and collect (the programs that step the envs, where XLA's compile is
+        most of the cost); learn, where most of the run time goes, keeps
+        XLA's defaults."""
 
     anneal_env_steps: int | None = None
     course_schedule: CourseSchedule | None = None
