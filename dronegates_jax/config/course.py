@@ -19,8 +19,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from dronegates_jax.params import EnvParams
 from dronegates_jax.env.scenarios import SCENARIOS
+from dronegates_jax.params import EnvParams
 
 
 def field_defaults() -> dict[str, tuple[Any, bool]]:

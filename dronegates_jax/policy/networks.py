@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dronegates_jax.env import core
 from dronegates_jax._brax import ppo_networks, running_statistics
+from dronegates_jax.env import core
 
 PACE_CAP = 0.995  # the tanh-Gaussian's pre-squash mean for the pace stays finite: atanh(0.995) = 3.0
 ACTIVATIONS = {"tanh": jax.nn.tanh, "swish": jax.nn.swish, "relu": jax.nn.relu}

@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from dronegates_jax.env import core
 from dronegates_jax._brax import running_statistics, specs
-from dronegates_jax.runtime.files import read_json
-from dronegates_jax.policy.networks import make_policy_fn, network_factory
+from dronegates_jax.env import core
 from dronegates_jax.params import EnvParams, is_static
+from dronegates_jax.policy.networks import make_policy_fn, network_factory
+from dronegates_jax.runtime.files import read_json
 
 CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
 TRAINER_FILE = "trainer_state.msgpack"

@@ -15,8 +15,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from dronegates_jax.training.checkpoints import Checkpoints
 from dronegates_jax.params import EnvParams
+from dronegates_jax.training.checkpoints import Checkpoints
 
 
 class _Stopped(Exception):

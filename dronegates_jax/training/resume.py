@@ -14,11 +14,11 @@ from typing import Any
 import msgpack
 from flax import serialization
 
+from dronegates_jax.params import EnvParams
 from dronegates_jax.runtime.distributed import agree, broadcast_bytes, processes
 from dronegates_jax.runtime.files import read_float_csv
-from dronegates_jax.params import EnvParams
-from dronegates_jax.storage.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SUMMARY_FILE, TRAINER_FILE, RunError,
-                                       load_run)
+from dronegates_jax.storage.run_folder import (CONFIG_FILE, METRICS_FILE, POLICY_FILE, SUMMARY_FILE, TRAINER_FILE,
+                                               RunError, load_run)
 from dronegates_jax.training.train_config import TrainConfig
 
 

@@ -26,24 +26,24 @@ from typing import Any, Callable
 
 import jax
 
-from dronegates_jax.wrappers.brax_env import DroneGatesEnv, wrap_for_training
-from dronegates_jax.training.checkpoints import Checkpoints, Progress
+from dronegates_jax.config.presets import FAST, PAPER, PRESETS
+from dronegates_jax.evaluation.programs import (PROBE_EPISODES, collect_evaluation, dispatch_evaluation,
+                                                evaluate_params, make_evaluator)
+from dronegates_jax.params import EnvParams
+from dronegates_jax.policy.networks import network_factory
 from dronegates_jax.runtime.compilation import (CPU_COMPILER_OPTIONS, DEFAULT_CACHE, PROGRAM_DIR, CompileSetup,
-                                        CompileTimer, compile_setup, compiler_options, enable_compile_cache)
+                                                CompileTimer, compile_setup, compiler_options, enable_compile_cache)
+from dronegates_jax.runtime.files import write_json
+from dronegates_jax.storage.run_folder import (CONFIG_FILE, SUMMARY_FILE, TRAINER_FILE, RunError, env_params_to_json,
+                                               load_run, spec_to_json)
+from dronegates_jax.training.checkpoints import Checkpoints, Progress
 from dronegates_jax.training.curriculum import make_curriculum
 from dronegates_jax.training.epochs import EpochPipeline
-from dronegates_jax.evaluation.programs import (PROBE_EPISODES, collect_evaluation, dispatch_evaluation, evaluate_params,
-                                      make_evaluator)
-from dronegates_jax.runtime.files import write_json
-from dronegates_jax.policy.networks import network_factory
-from dronegates_jax.params import EnvParams
 from dronegates_jax.training.ppo_loop import PPOLoop, PPOSettings
-from dronegates_jax.config.presets import FAST, PAPER, PRESETS
 from dronegates_jax.training.resume import Resume, resume_point
-from dronegates_jax.storage.run_folder import (CONFIG_FILE, SUMMARY_FILE, TRAINER_FILE, RunError, env_params_to_json,
-                                       load_run, spec_to_json)
 from dronegates_jax.training.run_plan import RunPlan, plan_epochs, plan_run
 from dronegates_jax.training.train_config import ConfigError, TrainConfig
+from dronegates_jax.wrappers.brax_env import DroneGatesEnv, wrap_for_training
 
 __all__ = ["CPU_COMPILER_OPTIONS", "DEFAULT_CACHE", "FAST", "PAPER", "PRESETS", "PROBE_EPISODES", "PROGRAM_DIR",
            "CompileTimer", "ConfigError", "Progress", "Resume", "RunError", "RunPlan", "TrainConfig", "TrainResult",

@@ -10,12 +10,12 @@ import dataclasses
 from typing import Any
 
 from dronegates_jax.config.course import build_course
-from dronegates_jax.training.curriculum import check_curriculum_spec
-from dronegates_jax.policy.networks import check_network_spec
-from dronegates_jax.params import OBS_MODES, EnvParams
-from dronegates_jax.training.ppo_settings import PPOSettings
 from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS
 from dronegates_jax.env.scenarios import SCENARIOS
+from dronegates_jax.params import OBS_MODES, EnvParams
+from dronegates_jax.policy.networks import check_network_spec
+from dronegates_jax.training.curriculum import check_curriculum_spec
+from dronegates_jax.training.ppo_settings import PPOSettings
 
 
 class ConfigError(ValueError):
