@@ -1,10 +1,10 @@
 """A run folder on disk: the parameter file (flax msgpack, never a pickle),
 config.json's env parameters, and ``load_run``.
 
-Layout (what ``training.train`` writes):
+Layout (what ``training.run.train`` writes):
   config.json            everything needed to rebuild the env and the network
   policy.msgpack         (normaliser, policy, value) parameters
-  trainer_state.msgpack  the whole PPO state after the last epoch (see ppo_loop.py)
+  trainer_state.msgpack  the whole PPO state after the last epoch (see training/ppo_state.py)
   snapshots/             policy.msgpack at a few intermediate steps (Figure 7)
   metrics.csv, summary.json, training_curve.png
 Loading reads JSON and msgpack only, and checks every parameter's shape
@@ -22,11 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from dronegates_jax.env import core
 from dronegates_jax._brax import running_statistics, specs
-from dronegates_jax.runtime.files import read_json
-from dronegates_jax.policy.networks import make_policy_fn, network_factory
+from dronegates_jax.env import core
 from dronegates_jax.params import EnvParams, is_static
+from dronegates_jax.policy.networks import make_policy_fn, network_factory
+from dronegates_jax.runtime.files import read_json
 
 CONFIG_FILE, POLICY_FILE, SUMMARY_FILE, METRICS_FILE = "config.json", "policy.msgpack", "summary.json", "metrics.csv"
 TRAINER_FILE = "trainer_state.msgpack"
