@@ -60,7 +60,7 @@ def params_from_bytes(data: bytes, spec: dict[str, Any], where: str = "parameter
     if not isinstance(raw, dict) or set(raw) != {"normalizer", "policy", "value"}:
         raise RunError(f"{where} does not hold (normalizer, policy, value) parameters; re-run train.py")
     # shapes and structure only: initialising the networks for real compiles
-    # ~30 small programs (1.9 s of a 3 s load_run in a fresh process)
+    # ~30 small programs, most of a fresh process's load_run
     template = jax.eval_shape(lambda: params_template(spec))
     t_state = serialization.to_state_dict({"normalizer": template[0], "policy": template[1], "value": template[2]})
     t_flat = _flatten(t_state)

@@ -27,7 +27,7 @@ from dronegates_jax.runtime.distributed import gather_trees
 class TrainingState:
     """Brax ppo.train's ``TrainingState``, field for field (the same pytree and
     state dict). Defined here because importing Brax's module imports its
-    checkpointing (orbax), a quarter of a second of every run."""
+    checkpointing (orbax), which every run would pay for at start-up."""
 
     optimizer_state: optax.OptState
     params: ppo_losses.PPONetworkParams

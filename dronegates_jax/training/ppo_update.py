@@ -49,11 +49,9 @@ def _loss_and_flat_pgrad(loss_fn: Callable):
     """Brax's ``loss_and_pgrad`` with the gradients averaged across the pmap
     axis as one vector: one all-reduce per minibatch instead of one per
     parameter array. Across processes (gloo on CPU) an all-reduce costs
-    milliseconds whatever its size, and each waits for the slower process:
-    a training step of PPO's 40 minibatches at 64 envs, 2 processes on 2
-    busy cores, once took 1.7 s with the 12 arrays and 0.16 s packed, though
-    at other times the two were close (benchmarks/bench_scale.py measures
-    both). The same averages (the elements are summed alike), only packed."""
+    milliseconds whatever its size, and each waits for the slower process,
+    so one packed all-reduce beats one per array (benchmarks/bench_scale.py
+    measures both). The same averages (the elements are summed alike), only packed."""
     value_and_grad = jax.value_and_grad(loss_fn, has_aux=True)
 
     def loss_and_grad(*args, **kwargs):
