@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+from jax import monitoring
 
 from dronegates_jax.runtime.program_cache import ProgramCache
 
@@ -59,8 +60,6 @@ class CompileTimer:
 
     def __init__(self):
         self.seconds = 0.0
-        from jax import monitoring
-
         monitoring.register_event_duration_secs_listener(self._on_event)
 
     def _on_event(self, event: str, duration: float, **_):

@@ -2,27 +2,24 @@
 
 JAX's persistent compilation cache saves XLA's compile, not the work before
 it: every process still traces the Python code into a jaxpr and lowers it to
-StableHLO to compute the cache key, which for PPO's collect and learn steps,
-the env reset, the initialisation and the evaluator was ~5 s of a 15 s run on
-2 CPU cores.
+StableHLO to compute the cache key, for each of PPO's collect and learn
+steps, the env reset, the initialisation and the evaluator.
 ``ProgramCache`` stores the compiled executable itself
-(``jax.experimental.serialize_executable``) and loads it back without tracing.
+(``jax.experimental.serialize_executable``) and loads it back without tracing;
+``LazyProgram`` is one such program, compiled (or loaded, optionally in a
+background thread) at its first call.
 
-A program's file is named by its name, an environment digest (the source of
-every module of this package, the versions of jax, jaxlib, brax, flax, optax,
-chex and numpy, JAX's configuration, XLA_FLAGS, the CPU's model and flags,
-the devices and the process's place among processes) and the caller's
-description of it (the resolved preset, env parameters and batch geometry:
-what the Python closure bakes in), with the XLA options it is compiled with
-(``compiler_options``). The file holds the argument signature (tree
-structure, shapes, dtypes, shardings) and the devices it was compiled for,
-checked before it is used, and a SHA-256 of the executable, checked before
-it is loaded. Change any of them and the program is compiled afresh; files
-from another environment (an older version of the code or libraries) are
-deleted when a program is stored. A file that cannot be read, fails its
-checksum or does not load is compiled again and rewritten (atomically). Writing is best effort: a cache
-directory that cannot be written costs the next run its speed, never this
-run its result (a warning says so).
+A program's file, ``<name>-<digest>-<key>.bin``, is named by its name, the
+environment digest and the caller's description of it with its XLA options
+(``program_keys``: what changes the program changes the name). The file
+holds the argument signature and the devices it was compiled for, checked
+before it is used, and a SHA-256 of the executable, checked before it is
+loaded. Files from another environment (an older version of the code or
+libraries) are deleted when a program is stored. A file that cannot be read,
+fails its checksum or does not load is compiled again and rewritten
+(atomically). Writing is best effort: a cache directory that cannot be
+written costs the next run its speed, never this run its result (a warning
+says so).
 
 The stored executable is pickled, as JAX's serialize_executable makes it: like
 JAX's own cache (compiled machine code), a cache directory is trusted; never
@@ -38,79 +35,19 @@ compiles its five programs any other way.
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 import pickle
-import platform
 import threading
 import warnings
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable
 
 import jax
+from jax.experimental import serialize_executable
+from jax.experimental.compilation_cache import compilation_cache
 
 from dronegates_jax.runtime.files import atomic_write_bytes
-
-_VERSIONED = ("jax", "jaxlib", "brax", "flax", "optax", "chex", "numpy")
-# JAX options that change what is compiled; the cache's own and logging options do not
-_CONFIG_IGNORED = ("compilation_cache", "persistent_cache", "log_compiles", "explain_cache_misses")
-
-
-def environment_digest(package: Path | None = None) -> str:
-    """What every program's key shares: this package's source (``package``:
-    the package's folder, its subpackages included; this one by default), library versions, JAX's
-    configuration, XLA_FLAGS, the CPU and the devices."""
-    h = hashlib.sha256()
-    root = package or Path(__file__).parents[1]
-    for path in sorted(root.rglob("*.py")):
-        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
-    versions = {}
-    for name in _VERSIONED:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = None
-    h.update(json.dumps(versions, sort_keys=True).encode())
-    config = {k: repr(v) for k, v in jax.config.values.items() if not any(s in k for s in _CONFIG_IGNORED)}
-    h.update(json.dumps(config, sort_keys=True).encode())
-    h.update(os.environ.get("XLA_FLAGS", "").encode())
-    # XLA:CPU compiles for this CPU's instruction set: a cache shared with
-    # another machine must not hand it code it cannot run
-    h.update((platform.machine() + _cpu_flags()).encode())
-    devices = jax.devices()
-    h.update(repr([(d.platform, d.device_kind, d.id, d.process_index) for d in devices]).encode())
-    h.update(repr((devices[0].client.platform_version, jax.process_index(), jax.process_count())).encode())
-    return h.hexdigest()
-
-
-def _cpu_flags() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith(("model name", "flags")):
-                    return line
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def program_key(name: str, description: dict[str, Any]) -> str:
-    """The hex key of program ``name`` described by ``description`` (JSON-able)."""
-    h = hashlib.sha256(json.dumps({"name": name, "description": description}, sort_keys=True,
-                                  default=repr).encode())
-    return h.hexdigest()[:32]
-
-
-def signature(args: tuple) -> str:
-    """The arguments' tree structure and each leaf's shape, dtype and sharding:
-    what a compiled program must be called with. Not weak types: a compiled
-    program takes either (a fresh env state has a weak-typed leaf, the same
-    state restored from a trainer state does not: one program serves both)."""
-    leaves, tree = jax.tree.flatten(args)
-    return repr(tree) + repr([(tuple(getattr(x, "shape", ())), str(getattr(x, "dtype", type(x).__name__)),
-                               str(getattr(x, "sharding", ""))) for x in leaves])
-
+from dronegates_jax.runtime.program_keys import (  # noqa: F401  (environment_digest, program_key: re-exported)
+    environment_digest, program_key, signature, with_options)
 
 Loaded = tuple[str, jax.stages.Compiled]  # (the signature it was compiled for, the program)
 
@@ -145,11 +82,9 @@ class ProgramCache:
         """The stored program and its signature, or None when there is none
         usable (missing, unreadable, corrupted, or from an incompatible build)."""
         try:
-            path = self.path(name, _with_options(description, compiler_options))
+            path = self.path(name, with_options(description, compiler_options))
             if path is None or not path.exists():
                 return None
-            from jax.experimental import serialize_executable
-
             sig, device_ids, digest, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
             if hashlib.sha256(payload).hexdigest() != digest:
                 return None
@@ -184,15 +119,13 @@ class ProgramCache:
             return lowered.compile(compiler_options)
         program = _compile_bypassing_persistent_cache(lowered, compiler_options)
         try:
-            self._store(name, _with_options(description, compiler_options), sig, program)
+            self._store(name, with_options(description, compiler_options), sig, program)
         except Exception as err:  # e.g. a read-only or full disk: this run goes on
             warnings.warn(f"program cache: could not store {name} in {self.directory} ({err}); "
                           "the next run will compile it again", stacklevel=2)
         return program
 
     def _store(self, name: str, description: dict[str, Any], sig: str, program: jax.stages.Compiled) -> None:
-        from jax.experimental import serialize_executable
-
         try:
             payload, in_tree, out_tree = serialize_executable.serialize(program)
         except (ValueError, NotImplementedError):  # e.g. a program with closed-over constants
@@ -210,9 +143,6 @@ class ProgramCache:
                 stale.unlink(missing_ok=True)
 
 
-def _with_options(description: dict[str, Any], compiler_options: dict[str, Any] | None) -> dict[str, Any]:
-    return {**description, "compiler_options": compiler_options} if compiler_options else description
-
 
 def _compile_bypassing_persistent_cache(lowered, compiler_options=None) -> jax.stages.Compiled:
     """``lowered.compile()`` by XLA itself: an executable fetched from JAX's
@@ -220,8 +150,6 @@ def _compile_bypassing_persistent_cache(lowered, compiler_options=None) -> jax.s
     not found" when the reloaded copy runs). JAX decides once per process
     whether its cache is on, so the cache is switched off and reset around the
     compile (public API), then on and reset again."""
-    from jax.experimental.compilation_cache import compilation_cache
-
     with _COMPILE_LOCK:  # one switch at a time: programs may compile in several threads
         enabled = jax.config.values["jax_enable_compilation_cache"]
         jax.config.update("jax_enable_compilation_cache", False)
