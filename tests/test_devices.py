@@ -25,9 +25,10 @@ from dronegates_jax.evaluation.scripted import steer_to_prediction
 import dronegates_jax as dg
 p = dg.EnvParams()
 pol = lambda o: steer_to_prediction(o, p)
-kw = dict(drone_mults=[1.0, 2.0, 3.0], gate_mults=[1.0, 2.0], num_episodes=32)
-two = evaluation.sweep_speed(pol, p, jax.random.PRNGKey(0), **kw)
-one = evaluation.sweep_speed(pol, p, jax.random.PRNGKey(0), devices=jax.devices()[:1], **kw)
+kw = dict(drone_mults=[1.0, 2.0, 3.0], gate_mults=[1.0, 2.0])
+two = evaluation.sweep_speed(pol, p, jax.random.PRNGKey(0), options=evaluation.SweepOptions(num_episodes=32), **kw)
+one = evaluation.sweep_speed(pol, p, jax.random.PRNGKey(0),
+                             options=evaluation.SweepOptions(num_episodes=32, devices=jax.devices()[:1]), **kw)
 print(json.dumps({"devices": jax.device_count(), "two": two, "one": one}))
 """
 

@@ -15,6 +15,7 @@ import pytest
 
 import dronegates_jax as dg
 from dronegates_jax.evaluation import rollout as evaluation
+from dronegates_jax.evaluation import sweep
 from dronegates_jax.evaluation.programs import make_sweep_program
 from dronegates_jax.policy.networks import make_policy_fn
 from dronegates_jax.runtime.program_cache import ProgramCache
@@ -112,7 +113,8 @@ def test_sweep_compiles_once_for_the_whole_grid():
 
     ticks = []
     rows = evaluation.sweep_speed(policy, params, jax.random.PRNGKey(2), [0.5, 1.0, 3.0], [1.0, 4.0],
-                                  num_episodes=64, chunk=4,  # 6 cells in 2 calls, the last one padded
+                                  # 6 cells in 2 calls, the last one padded
+                                  evaluation.SweepOptions(num_episodes=64, chunk=4),
                                   progress=lambda *a: ticks.append(a))
     assert len(traces) == 1
     # progress in cells, with the success of the cells done so far (the padding not counted);
@@ -153,9 +155,10 @@ def test_policies_of_one_network_share_one_compile(loaded_run):
         exact = k.startswith(("success", "ended_", "mean_gates", "mean_episode_length", "episodes"))
         assert plain[k] == (v if exact else pytest.approx(v, rel=1e-5, abs=1e-6)), k
     # the speed sweep alike: one compile for both runs, each cell what evaluate gives it
-    before = evaluation._sweep_of_policy_arg._cache_size()
-    rows = [evaluation.sweep_speed(pol, params, key, [2.0], [1.0], num_episodes=24) for pol in (trained, untrained)]
-    assert evaluation._sweep_of_policy_arg._cache_size() == before + 1
+    before = sweep._sweep_of_policy_arg._cache_size()
+    rows = [evaluation.sweep_speed(pol, params, key, [2.0], [1.0], evaluation.SweepOptions(num_episodes=24))
+            for pol in (trained, untrained)]
+    assert sweep._sweep_of_policy_arg._cache_size() == before + 1
     cell = params.replace(drone_speed_mult=2.0, gate_speed_mult=1.0)
     for pol, (row,) in zip((trained, untrained), rows):
         alone = dg.evaluate(pol, cell, jax.random.split(key, 1)[0], 24)
@@ -169,12 +172,12 @@ def test_a_stored_sweep_program_gives_the_same_rows_and_loads_instead_of_compili
     rows are the policy's own sweep's, and a second cache on the folder loads it."""
     spec, params, key = loaded_run.config["spec"], loaded_run.env_params, jax.random.PRNGKey(4)
     # the grid and episodes of the test above: its sweep program serves this one's reference
-    want = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], num_episodes=24)
+    options = evaluation.SweepOptions(num_episodes=24)
+    want = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], options)
     for stored in (False, True):
         programs = ProgramCache(tmp_path)
         program = make_sweep_program(spec, loaded_run.policy, 24, programs, params)
-        rows = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], num_episodes=24,
-                                      program=program)
+        rows = evaluation.sweep_speed(loaded_run.policy, params, key, [2.0], [1.0], options, program=program)
         assert (programs.hits, programs.misses) == ((1, 0) if stored else (0, 1))
         np.testing.assert_equal(rows, want)  # every figure exactly (NaN pred_error_m equal to NaN)
 

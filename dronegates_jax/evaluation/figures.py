@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from dronegates_jax.viz import plots
-from dronegates_jax.evaluation.rollout import rollout
+from dronegates_jax.evaluation.episodes import rollout
 from dronegates_jax.runtime.files import atomic_write_bytes, read_float_csv
 
 plt = plots.plt
@@ -86,6 +86,7 @@ def fig6(eps: list[dict], params, path: Path) -> Path:
         ax = fig.add_subplot(2, 2, k + 1, projection="3d")
         p = ep["pos"]
         seg = np.stack([p[:-1], p[1:]], axis=1)
+        # matplotlib's 3-D toolkit, loaded only for the one figure that draws in 3-D
         from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
         lc = Line3DCollection(seg, cmap="viridis", norm=plt.Normalize(-1, 1), linewidths=2.5)
@@ -138,6 +139,7 @@ def fig8(ep: dict, path: Path) -> Path:
 
 
 def animation(ep: dict, params, path: Path, stride: int = 2) -> Path:
+    # matplotlib's animation writer (Pillow), loaded only when an animation is drawn
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     fig, (top, side) = plt.subplots(1, 2, figsize=(10, 3.6))

@@ -2,7 +2,7 @@
 core env, compiled once (through the program cache) and run in chunks of its
 batch. It gives the per-epoch probe (metrics.csv) and the final evaluation
 (summary.json); eval.py's speed sweep compiles its chunk program the same
-way. Results per episode are evaluation.rollout's; ``summarize`` turns them
+way. Results per episode are ``episodes.rollout``'s; ``summarize`` turns them
 into rates (fractions) and means.
 """
 
@@ -14,7 +14,8 @@ from typing import Any
 import jax
 import numpy as np
 
-from dronegates_jax.evaluation.rollout import rollout, summarize, sweep_cells
+from dronegates_jax.evaluation.episodes import rollout, summarize
+from dronegates_jax.evaluation.sweep import sweep_cells
 from dronegates_jax.policy.networks import NETWORK_KEYS, make_apply_fn
 from dronegates_jax.params import EnvParams, is_static
 from dronegates_jax.runtime.program_cache import LazyProgram, ProgramCache
@@ -66,7 +67,7 @@ def make_evaluator(spec: dict[str, Any], num_episodes: int, horizon: int, progra
 
 def make_sweep_program(spec: dict[str, Any], policy: jax.tree_util.Partial, num_episodes: int,
                        programs: ProgramCache, env_params: EnvParams):
-    """(grid, keys) -> ``evaluation.sweep_cells`` of a run's ``policy``
+    """(grid, keys) -> ``sweep.sweep_cells`` of a run's ``policy``
     (``make_policy_fn(spec, params)``) for a chunk of cells of course
     ``env_params`` (``sweep_speed``'s ``program``), episodes of at most its
     max_steps, compiled at the first call through ``programs``, so that a later
