@@ -5,6 +5,7 @@ with a --help that lists the scenarios and keys, and a progress bar with ETA."""
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import sys
 import time
@@ -19,8 +20,6 @@ def skip_final_collection() -> None:
     """Called as a command line returns: the interpreter's last garbage
     collection over JAX's and Brax's objects takes ~0.6 s of a ~10 s run;
     frozen objects are skipped (every output file is already closed)."""
-    import gc
-
     gc.freeze()
 
 

@@ -19,12 +19,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
+from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, skip_final_collection, unwritable
 from dronegates_jax.runtime import distributed
-from dronegates_jax.cli.common import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
-                                unwritable)
 
 SWEEPS = ("speed",)
 DEFAULT_DRONE_MULTS = [0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
@@ -94,8 +92,9 @@ def check_mults(name: str, values, default):
     return values
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
+def check_args(args) -> tuple[list[float], list[float]]:
+    """Fails (one line, exit 2) on flags that cannot work; returns the sweep's
+    (drone multipliers, gate multipliers). No JAX here: it runs before JAX starts."""
     if args.sweep is not None and args.sweep not in SWEEPS:
         fail(f"--sweep {args.sweep!r} is unknown; use one of {', '.join(SWEEPS)}")
     if args.episodes < 1:
@@ -106,7 +105,13 @@ def main(argv=None) -> int:
     gate_mults = check_mults("gate-mults", args.gate_mults, DEFAULT_GATE_MULTS)
     if args.figures and (args.set or args.scenario):
         fail("--figures draws the run's own course at nominal speeds; drop --set and --scenario")
-    launch = distributed.check_flags(args)
+    return drone_mults, gate_mults
+
+
+def join(args, launch: distributed.Launch | None):
+    """Sets up JAX's environment and joins the processes; returns (this
+    process's place, the run folders, the output folder): one process checks
+    its folders before JAX starts, several take process 0's."""
     if launch is None:  # one process: the folders are checked before JAX starts
         run_dirs, out, problem = folders(args)
         if problem:
@@ -123,170 +128,18 @@ def main(argv=None) -> int:
 
         shared = distributed.decided(writers_folders)
         run_dirs, out = [Path(d) for d in shared[0]], Path(shared[1])
-
-    import jax
-
-    # every process joins the check (a collective), whatever its own device count
-    distributed.agree(f"--devices {args.devices} asks for more devices than the {jax.local_device_count()} available"
-                      if args.devices > jax.local_device_count() else None)
-    devices = jax.local_devices()[:args.devices]
-
-    from dronegates_jax.storage.run_folder import RunError, load_run
-    from dronegates_jax.runtime.compilation import PROGRAM_DIR, enable_compile_cache, program_cache
-
-    cache = enable_compile_cache(args.cache)
-
-    runs, problem = [], None
-    for d in run_dirs:
-        try:
-            runs.append(load_run(d))
-        except RunError as err:  # every process reads the runs: each says what it found
-            problem = problem or str(err)
-    distributed.agree(problem)
-    change = course_change(args)
-    courses = [course(run, args.scenario, change) for run in runs]
-    from dronegates_jax.evaluation import rollout as evaluation
-    from dronegates_jax.viz import plots
-    from dronegates_jax.evaluation.programs import make_sweep_program
-    from dronegates_jax.training.checkpoints import Progress
-    from dronegates_jax.runtime.files import write_json
-
-    key = jax.random.PRNGKey(args.seed)
-    t0 = time.perf_counter()
-    if args.sweep == "speed":
-        bar = progress_printer("sweep" if not procs.several else f"sweep (process {procs.index})", unit="cells")
-        # a folder of its own: storing a program prunes its folder of other builds'
-        # files (another --devices is another XLA_FLAGS), which must not be train()'s
-        programs = program_cache(cache, f"{PROGRAM_DIR}/sweep")
-        per_run = []
-        for i, run in enumerate(runs):
-            def tick(done, total, success, i=i):
-                bar(Progress(i * total + done, len(runs) * total, time.perf_counter() - t0, {"success_rate": success}))
-            # no directory (cache off, several processes): the policy's own sweep, compiled once for every run
-            program = None if programs.directory is None else make_sweep_program(
-                run.config["spec"], run.policy, args.episodes, programs, courses[i])
-            per_run.append(evaluation.sweep_speed(run.policy, courses[i], key, drone_mults, gate_mults,
-                                                  args.episodes, progress=tick, devices=devices,
-                                                  across_processes=True, program=program))
-        bar.close()
-        if not procs.writer:
-            print(f"process {procs.index} of {procs.count}: computed its share of the {len(per_run[0])} cells "
-                  f"in {time.perf_counter() - t0:.1f} s; process 0 writes {out}/sweep_speed.*")
-            return 0
-        rows = combine_sweeps(per_run)
-        csv_path, json_path = write_sweep(out, rows, runs, args, {"scenario": args.scenario, "set": change})
-        png = plots.sweep_heatmap(rows, drone_mults, gate_mults, out / "sweep_speed.png")
-        best = max(rows, key=lambda r: r["success_rate"])
-        nominal_row = next((r for r in rows if r["drone_speed_mult"] == 1.0 and r["gate_speed_mult"] == 1.0), None)
-        msg = f"sweep: {len(rows)} cells x {args.episodes} episodes x {len(runs)} run(s) in {time.perf_counter() - t0:.1f} s"
-        if nominal_row:
-            msg += f"; nominal success {100 * nominal_row['success_rate']:.1f} %"
-        print(msg + f"; best {100 * best['success_rate']:.1f} % at drone x{best['drone_speed_mult']:g}, "
-              f"gate x{best['gate_speed_mult']:g}")
-        print(f"wrote {csv_path}, {json_path}, {png}")
-    elif not procs.writer:
-        print(f"process {procs.index} of {procs.count}: only a sweep is shared; process 0 evaluates and writes "
-              f"{out}/")
-    elif args.figures:
-        from dronegates_jax.evaluation import figures
-
-        paths = figures.write_all(runs[0], out / "figures", key)
-        print(f"wrote {len(paths)} figures to {out / 'figures'}/")
-    else:
-        results = [evaluation.evaluate(run.policy, params, key, args.episodes) for run, params in zip(runs, courses)]
-        result = results[0] if len(runs) == 1 else evaluation.across_runs(results)
-        # the run folders, not across_runs' count of them
-        payload = {**result, "runs": [str(r.path) for r in runs], "episodes_per_run": args.episodes,
-                   "spread": "over 8 episode batches" if len(runs) == 1 else "across runs",
-                   "course": {"scenario": args.scenario, "set": change},
-                   "speeds": {k: float(getattr(courses[0], k)) for k in ("drone_speed_mult", "gate_speed_mult")}}
-        if len(runs) > 1:
-            payload["per_run"] = results
-        path = write_json(out / "eval.json", payload)
-        print(f"success {100 * result['success_rate']:.1f} +- {100 * result['success_rate_std']:.1f} %, "
-              f"reward/action {result['reward_per_action']:.2f} +- {result['reward_per_action_std']:.2f}, "
-              f"mean length {result['mean_episode_length']:.1f} steps over {result['episodes']} episodes "
-              f"on {describe(args.scenario, change)} ({time.perf_counter() - t0:.1f} s)")
-        print(f"wrote {path}")
-    return 0
+    return procs, run_dirs, out
 
 
-def nominal(run):
-    """The run's own course at its scenario's speeds (the paper's: 1 and 1), whatever speeds it trained at."""
-    from dronegates_jax.env.scenarios import SCENARIOS
+def main(argv=None) -> int:
+    args = parse(argv)
+    mults = check_args(args)
+    launch = distributed.check_flags(args)
+    procs, run_dirs, out = join(args, launch)
+    # JAX loads from here on: prepare_jax_env (in join) has set XLA_FLAGS
+    from dronegates_jax.cli.eval_steps import evaluate_runs
 
-    base = SCENARIOS.get(run.config.get("train", {}).get("scenario", "paper"), SCENARIOS["paper"])
-    return run.env_params.replace(drone_speed_mult=base.drone_speed_mult, gate_speed_mult=base.gate_speed_mult)
-
-
-def course_change(args) -> dict:
-    """--set's EnvParams fields (fails with one line on a bad one, or on one the sweep sets per cell)."""
-    from dronegates_jax.config.course import scenario
-    from dronegates_jax.config.overrides import SettingError, parse_sets
-
-    try:
-        change = parse_sets(args.set).env
-        if args.scenario is not None:
-            scenario(args.scenario)
-    except (SettingError, ValueError) as err:
-        fail(str(err))
-    swept = [k for k in ("drone_speed_mult", "gate_speed_mult") if k in change]
-    if args.sweep == "speed" and swept:
-        fail(f"--sweep speed sets {' and '.join(swept)} in every cell; use --drone-mults / --gate-mults instead")
-    return change
-
-
-def describe(name: str | None, change: dict) -> str:
-    """The course in words: "scenario intercept, meas_dropout=0.5", "the run's own course"."""
-    from dronegates_jax.config.overrides import format_setting
-
-    what = [f"scenario {name}" if name else "the run's own course"]
-    return ", ".join(what + [f"{k}={format_setting(v)}" for k, v in change.items()])
-
-
-def course(run, name: str | None, change: dict):
-    """The course to evaluate ``run`` on: without a scenario the run's own at
-    its scenario's speeds, else the scenario with the run's preset env fields and obs
-    mode; then ``change`` (--set). Fails with one line when it does not validate."""
-    from dronegates_jax.config.course import build_course, with_changes
-    from dronegates_jax.config.presets import PRESETS
-
-    try:
-        if name is None:
-            return with_changes(nominal(run), change).validate()
-        preset_env = PRESETS.get(run.config.get("train", {}).get("preset"), {}).get("env", {})
-        return build_course(name, preset_env, {"obs_mode": run.env_params.obs_mode}, change)
-    except ValueError as err:
-        fail(str(err))
-
-
-def combine_sweeps(per_run):
-    if len(per_run) == 1:
-        return per_run[0]
-    from dronegates_jax.evaluation.rollout import across_runs
-
-    rows = []
-    for cells in zip(*per_run):
-        row = {"drone_speed_mult": cells[0]["drone_speed_mult"], "gate_speed_mult": cells[0]["gate_speed_mult"]}
-        row.update(across_runs(list(cells)))
-        rows.append(row)
-    return rows
-
-
-def write_sweep(out: Path, rows, runs, args, course_record):
-    from dronegates_jax.runtime.files import atomic_write_text, write_json
-
-    for r in rows:
-        r["success_std"] = r["success_rate_std"]  # the column name others rely on
-    first = ["drone_speed_mult", "gate_speed_mult", "success_rate", "success_std"]
-    cols = first + [k for k in rows[0] if k not in first]
-    lines = [",".join(cols)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c]) for c in cols)
-                                for r in rows]
-    csv_path = atomic_write_text(out / "sweep_speed.csv", "\n".join(lines) + "\n")
-    json_path = write_json(out / "sweep_speed.json", {
-        "runs": [str(r.path) for r in runs], "episodes_per_cell": args.episodes, "course": course_record,
-        "spread": "over 8 episode batches" if len(runs) == 1 else "across runs", "cells": rows})
-    return csv_path, json_path
+    return evaluate_runs(args, procs, run_dirs, out, mults)
 
 
 def run() -> int:

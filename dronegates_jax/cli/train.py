@@ -21,11 +21,11 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.runtime import distributed
-from dronegates_jax.cli.common import (add_course_flags, fail, prepare_jax_env, progress_printer, skip_final_collection,
-                                unwritable)
+from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, skip_final_collection, unwritable
 from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS
 from dronegates_jax.constants import OBS_MODES
+from dronegates_jax.runtime import distributed
+from dronegates_jax.runtime.files import read_json
 
 
 def parse(argv):
@@ -57,8 +57,9 @@ def parse(argv):
     return ap.parse_args(argv)
 
 
-def main(argv=None) -> int:
-    args = parse(argv)
+def check_args(args) -> None:
+    """Fails (one line, exit 2) on a flag's value that cannot work (before the
+    launch flags are checked). No JAX here: it runs before JAX starts."""
     if args.preset not in PRESETS:
         fail(f"--preset {args.preset!r} is unknown; use one of {', '.join(PRESETS)}")
     if args.obs_mode not in OBS_MODES:
@@ -70,7 +71,10 @@ def main(argv=None) -> int:
     for name in SPEED_FLAGS:
         if getattr(args, name) is not None and not getattr(args, name) > 0:
             fail(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    launch = distributed.check_flags(args)
+
+
+def check_resume(args) -> None:
+    """Fails (one line, exit 2) on flags --resume cannot take (it keeps the run's own)."""
     if args.resume:
         if args.out and Path(args.out) != Path(args.resume):
             fail("--resume continues the run in its own folder; drop --out")
@@ -79,18 +83,28 @@ def main(argv=None) -> int:
                  if value]
         if given:
             fail(f"--resume keeps the run's own course and settings; drop {', '.join(given)}")
-    if launch is None:  # one process: the folder is checked before JAX starts
-        out = run_folder(args)
+
+
+def run_devices(args) -> int:
+    """--devices, or with --resume the run's own device count (a resume keeps
+    every setting of the run; an unusable config is reported later)."""
     devices = args.devices
     if args.resume and (Path(args.resume) / "config.json").is_file():
-        # the run's own device count (a resume keeps every setting of the run)
-        from dronegates_jax.runtime.files import read_json
-
         try:
             devices = int(read_json(Path(args.resume) / "config.json")["train"]["devices"])
         except (ValueError, KeyError, TypeError):
             pass  # resume_point reports an unusable config below
-    prepare_jax_env(devices=devices)
+    return devices
+
+
+def join(args, launch: distributed.Launch | None):
+    """Sets up JAX's environment, parses --set and joins the processes;
+    returns (this process's place, the run folder, TrainConfig.overrides or
+    None for --resume): one process checks its folder before JAX starts,
+    several take the one process 0 checked."""
+    if launch is None:  # one process: the folder is checked before JAX starts
+        out = run_folder(args)
+    prepare_jax_env(devices=run_devices(args))
     changes = None if args.resume else overrides(args)  # before the trainer's imports: a bad --set fails fast
     procs = distributed.start(launch)
     if procs.several:
@@ -101,77 +115,19 @@ def main(argv=None) -> int:
             return str(out), problem
 
         out = Path(distributed.decided(writers_folder))
+    return procs, out, changes
 
-    import dataclasses
 
-    from dronegates_jax.training.run import ConfigError, RunError, TrainConfig
-    from dronegates_jax.training.resume import shared_resume_point
+def main(argv=None) -> int:
+    args = parse(argv)
+    check_args(args)
+    launch = distributed.check_flags(args)
+    check_resume(args)
+    procs, out, changes = join(args, launch)
+    # the trainer (and JAX) load from here on: prepare_jax_env (in join) has set XLA_FLAGS
+    from dronegates_jax.cli.train_steps import train_run
 
-    resume = None
-    if args.resume:
-        config, resume = shared_resume_point(out)
-        if config.processes != procs.count:
-            distributed.agree(f"--resume {out}: the run trained as {config.processes} process(es) and resumes only "
-                              f"as {config.processes} (--num-processes {config.processes}), not {procs.count}")
-        remaining = max(int(resume.config.get("planned_env_steps", 0)) - resume.env_steps, 0)
-        more = args.timesteps or remaining
-        if more < 1:
-            distributed.agree(f"--resume {out}: the run already finished its {resume.env_steps:,} steps; "
-                              "pass --timesteps N to train N more")
-        # the seed stays: the trainer state carries the key the run would have used next
-        config = dataclasses.replace(config, timesteps=more, tensorboard=args.tensorboard or config.tensorboard)
-        if procs.writer:
-            print(f"resuming {out} at {resume.env_steps:,} steps for {more:,} more", flush=True)
-    else:
-        config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or DEFAULT_TIMESTEPS, seed=args.seed,
-                             obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
-                             num_epochs=args.epochs, eval_episodes=args.episodes, tensorboard=args.tensorboard,
-                             scenario=args.scenario or "paper", overrides=changes, processes=procs.count)
-    try:
-        config.resolved()
-    except ConfigError as err:
-        distributed.agree(str(err))
-    from dronegates_jax.config.overrides import format_setting
-
-    from dronegates_jax.training.run import train
-
-    changed = {**config.overrides.get("env", {}), **{k: v for k, v in config.overrides.items() if k != "env"}}
-    if procs.writer:
-        print(f"training {config.timesteps:,} steps, {config.num_envs} envs, preset {config.preset}, "
-              f"scenario {config.scenario}, obs {config.obs_mode}, seed {config.seed}"
-              + "".join(f", {k}={format_setting(v)}" for k, v in changed.items())
-              + (f", {procs.count} processes" if procs.several else "") + f" -> {out}", flush=True)
-    else:
-        print(f"process {procs.index} of {procs.count}: stepping {config.num_envs // procs.count} of the "
-              f"{config.num_envs} envs; process 0 writes {out}", flush=True)
-    bar = progress_printer("train") if procs.writer else None
-    try:
-        summary = train(config, out, progress=bar, compile_cache=args.cache, resume=resume).summary
-    except (ConfigError, RunError) as err:
-        distributed.fail_alone(str(err))
-    except KeyboardInterrupt:
-        if not procs.writer:
-            print(f"\ninterrupted: process {procs.index} stopped; process 0 keeps the last checkpoint in {out}",
-                  file=sys.stderr)
-            return 130
-        bar.close()
-        if (Path(out) / "policy.msgpack").exists():
-            print(f"\ninterrupted: the last checkpoint in {out} is loadable (python eval.py --run {out})",
-                  file=sys.stderr)
-        else:
-            print(f"\ninterrupted before the first checkpoint: {out} holds no policy yet", file=sys.stderr)
-        return 130
-    if not procs.writer:
-        print(f"process {procs.index} of {procs.count}: done, {summary['env_steps']:,} steps in "
-              f"{summary['train_seconds']:.1f} s; process 0 evaluates and writes {out}/")
-        return 0
-    bar.close()
-    print(f"success {100 * summary['success_rate']:.1f} % over {summary['episodes']} fresh episodes, "
-          f"reward/action {summary['reward_per_action']:.2f}, mean length {summary['mean_episode_length']:.1f} "
-          f"steps | {summary['env_steps']:,} steps in {summary['train_seconds']:.1f} s "
-          f"(compile {summary['compile_seconds']:.1f} s), total {summary['wall_seconds']:.1f} s")
-    print(f"wrote {out}/")
-    return 0
+    return train_run(args, procs, out, changes)
 
 
 SPEED_FLAGS = ("drone_speed_mult", "gate_speed_mult")  # shorthand for --set of the same name
@@ -205,6 +161,7 @@ def course_help() -> str:
 
 def overrides(args) -> dict:
     """TrainConfig.overrides from --set and the speed flags (fails with one line on a bad --set)."""
+    # here, not at the top: it imports JAX, which must wait for prepare_jax_env's XLA_FLAGS
     from dronegates_jax.config.overrides import SettingError, parse_sets
 
     try:
