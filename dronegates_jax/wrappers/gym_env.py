@@ -77,6 +77,7 @@ class DroneGatesGymEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array" or self._state is None:
             return None
+        # matplotlib loads only when a frame is drawn, not with the env
         from dronegates_jax.viz.plots import render_state
 
         return render_state(self._state, self.params)

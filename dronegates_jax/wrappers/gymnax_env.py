@@ -48,6 +48,7 @@ from flax import struct
 from gymnax.environments import environment, spaces
 
 from dronegates_jax.env import core
+from dronegates_jax.env.scenarios import SCENARIOS
 from dronegates_jax.params import EnvParams
 
 ENV_NAME = "DroneGates-v0"
@@ -204,8 +205,6 @@ def make_gymnax(scenario: str = "paper", **changes) -> tuple[DroneGatesGymnax, D
     by ``EnvParams.validate()``.
 
         env, env_params = make_gymnax("intercept", meas_dropout=0.5, max_steps_in_episode=300)"""
-    from dronegates_jax.env.scenarios import SCENARIOS
-
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; one of {sorted(SCENARIOS)}")
     base = DroneGatesParams(max_steps_in_episode=int(SCENARIOS[scenario].max_steps), course=SCENARIOS[scenario])
