@@ -93,7 +93,7 @@ def run_devices(args) -> int:
         try:
             devices = int(read_json(Path(args.resume) / "config.json")["train"]["devices"])
         except (ValueError, KeyError, TypeError):
-            pass  # resume_point reports an unusable config below
+            pass  # resume_point reports an unusable config later
     return devices
 
 
