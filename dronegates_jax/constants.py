@@ -61,6 +61,6 @@ HORIZON_GRID = 128
 """The intercept rule searches crossing times 0..HORIZON_GRID-1 steps (a static
 size); ``max_horizon`` must stay below it."""
 FILTER_MODELS = ("cv", "ca", "harmonic")
-"""Motion models the IMM can hold (``filters/imm.py`` explains each)."""
+"""Motion models the IMM can hold (``filters/models.py`` explains each)."""
 PATTERNS = ("static", "bounce", "sinusoid", "circle", "manoeuvre")
 """Gate motion patterns, in the order of ``EnvParams.pattern_probs``."""

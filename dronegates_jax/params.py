@@ -78,9 +78,9 @@ class EnvParams:
     # --- gate filters (eq. 8-15; imm.py) -------------------------------------------
     # The IMM's models (static: they fix the filter's shapes), in imm.MODELS'
     # names; the paper's pair is ("cv", "ca"). Per model: process noise q
-    # ((m/s^2)^2, see imm._noise_gain) and rate (ca: 1/s a manoeuvre fades at,
+    # ((m/s^2)^2, see filters/models.py) and rate (ca: 1/s a manoeuvre fades at,
     # 0 = the paper's CA; harmonic: rad/s; cv: unused); transition (M, M), row = from.
-    # Defaults: the paper's pair, tuned for this course (benchmarks/tune_imm.py;
+    # Defaults: the paper's pair, tuned for this course (studies/tune_imm;
     # PAPER_FILTER in scenarios.py holds the paper's own values).
     imm_transition: jax.Array = struct.field(
         default_factory=lambda: np.asarray([[0.997, 0.003025], [0.08846, 0.9115]], np.float32)

@@ -314,3 +314,24 @@ def test_a_loaded_program_that_calls_lapack_runs_in_a_fresh_process(tmp_path):
         assert res.returncode == 0, f"exit {res.returncode}: {res.stderr[-2000:]}"
         lines.append(res.stdout.split()[-3:])
     assert lines == [["0", "1", "True"], ["1", "0", "True"]]
+
+
+def test_the_digest_holds_the_cpus_model_and_its_instruction_set(tmp_path, monkeypatch):
+    """XLA:CPU compiles for this CPU's instruction set: two machines with one
+    model name but other flags must not share a stored program."""
+    import builtins
+
+    from dronegates_jax.runtime import program_keys
+
+    cpuinfo = tmp_path / "cpuinfo"
+    real_open = builtins.open
+
+    def fake_open(path, *args, **kwargs):
+        return real_open(cpuinfo if path == "/proc/cpuinfo" else path, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "open", fake_open)
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: sse2 avx2\n\nprocessor\t: 1\n")
+    with_avx2 = program_keys._cpu_flags()
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: sse2\n")
+    assert "Some CPU" in with_avx2 and "avx2" in with_avx2
+    assert program_keys._cpu_flags() != with_avx2

@@ -18,8 +18,8 @@ from dronegates_jax.runtime.errors import fail  # noqa: F401  (the commands take
 
 def skip_final_collection() -> None:
     """Called as a command line returns: the interpreter's last garbage
-    collection over JAX's and Brax's objects takes ~0.6 s of a ~10 s run;
-    frozen objects are skipped (every output file is already closed)."""
+    collection over JAX's and Brax's objects is a noticeable part of a short
+    run; frozen objects are skipped (every output file is already closed)."""
     gc.freeze()
 
 

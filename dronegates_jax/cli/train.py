@@ -4,8 +4,8 @@
     python train.py --preset paper --obs-mode none --out runs/paper-none
     python train.py --scenario intercept --set meas_dropout=0.5 --set learning_rate=6e-4
 
-Writes runs/<name>/ (config.json, policy.msgpack, snapshots/, metrics.csv,
-summary.json, training_curve.png) and prints progress and a summary.
+Writes runs/<name>/ (config.json, policy.msgpack, trainer_state.msgpack,
+snapshots/, metrics.csv, summary.json, training_curve.png) and prints progress and a summary.
 Ctrl-C stops cleanly; the last epoch's checkpoint stays loadable.
 
 Several processes (JAX's distributed runtime; one terminal, host or task each):

@@ -11,7 +11,7 @@
   (sigma 0.04 m) that misses 40 % of the measurements (the motion has to be
   filtered, not read off two measurements), and an IMM with a third,
   ``harmonic`` model for the circling and oscillating gates; both filters
-  (imm and the cv mode's) tuned for it by ``benchmarks/tune_imm.py``.
+  (imm and the cv mode's) tuned for it by ``studies/tune_imm``.
   Multipliers (``gate_speed_mult``, the speed sweep) scale its 0.18 m/s.
 """
 
@@ -29,7 +29,7 @@ SCENARIOS: dict[str, EnvParams] = {
     "paper": EnvParams(),
     "intercept": EnvParams(
         gate_speed=0.18, meas_noise_std=0.04, meas_dropout=0.4,
-        # the filters tuned for this course by benchmarks/tune_imm.py --scenario intercept
+        # the filters tuned for this course by python -m studies.tune_imm.run --scenario intercept
         imm_models=("cv", "ca", "harmonic"),
         imm_q=(5.868e-06, 3.585e-06, 3.879e-05),
         imm_rates=(0, 2.86, 0.3219),

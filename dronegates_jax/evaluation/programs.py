@@ -71,8 +71,7 @@ def make_sweep_program(spec: dict[str, Any], policy: jax.tree_util.Partial, num_
     (``make_policy_fn(spec, params)``) for a chunk of cells of course
     ``env_params`` (``sweep_speed``'s ``program``), episodes of at most its
     max_steps, compiled at the first call through ``programs``, so that a later
-    process loads it instead of tracing and lowering it (2.4 s of a warm
-    eval.py sweep of 20 s). The program ``make_sweep_fn(policy, ...)``
+    process loads it instead of tracing and lowering it again. The program ``make_sweep_fn(policy, ...)``
     compiles: the parameters are an argument, so runs of one network on
     courses of the same static fields share its file."""
     horizon = int(env_params.max_steps)

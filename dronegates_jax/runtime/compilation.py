@@ -22,8 +22,8 @@ from dronegates_jax.runtime.program_cache import ProgramCache
 # reset and collect programs then round some of the env's results differently
 # from XLA's defaults (init and the evaluator do not): a different, equally
 # valid trained policy. PPO's learn step keeps XLA's defaults: its SGD passes
-# are most of a run's time (~80 ms a training step, ~1.1x under these options;
-# benchmarks/bench_compile.py measures each program under both). Not for other backends, and not
+# are most of a run's time and run slower under these options
+# (benchmarks/bench_compile.py measures each program under both). Not for other backends, and not
 # process-wide (XLA_FLAGS): a user's own programs keep XLA's defaults.
 CPU_COMPILER_OPTIONS = {"xla_backend_optimization_level": 1, "xla_cpu_use_fusion_emitters": False}
 

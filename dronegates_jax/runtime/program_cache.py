@@ -174,7 +174,7 @@ def _prepare_lapack() -> None:
     it loads an executable that makes one: a stored program with a QR (the
     paper preset's orthogonal initialisation) run in a fresh process jumped
     through an empty table (a segmentation fault; jax 0.9.2). Lowering one
-    Cholesky (public API, ~10 ms, once per process) fills it."""
+    Cholesky (public API, once per process) fills it."""
     global _lapack_ready
     if _lapack_ready or jax.default_backend() != "cpu":
         return
@@ -204,7 +204,7 @@ class LazyProgram:
         self._error: BaseException | None = None
         self._compiling = False  # prepare_in_background was called
         if prefetch and cache.directory is not None:
-            # not a daemon: an exit while it loads waits for it (< 1 s) rather
+            # not a daemon: an exit while it loads waits for it rather
             # than tearing XLA down under it
             self._thread = threading.Thread(target=self._prefetch, name=f"load {name}")
             self._thread.start()

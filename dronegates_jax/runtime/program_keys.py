@@ -60,14 +60,20 @@ def environment_digest(package: Path | None = None) -> str:
 
 
 def _cpu_flags() -> str:
+    """The first processor's model name and instruction-set flags (/proc/cpuinfo),
+    or what ``platform`` knows where there is no such file."""
+    found: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
-                if line.startswith(("model name", "flags")):
-                    return line
+                key = line.split(":", 1)[0].strip()
+                if key in ("model name", "flags", "Features") and key not in found:
+                    found[key] = line.strip()
+                if len(found) >= 2:
+                    break
     except OSError:
         pass
-    return platform.processor()
+    return " | ".join(found.values()) or platform.processor()
 
 
 def program_key(name: str, description: dict[str, Any]) -> str:

@@ -32,7 +32,7 @@ _step = jax.jit(core.step)
 class DroneGatesGymEnv(gym.Env):
     """The moving-gate course as a ``gymnasium.Env``.
 
-    Observation: Box(-1e3, 1e3, (19,), float32), scaled to O(1) (see
+    Observation: Box(-1e3, 1e3, (20,), float32), scaled to O(1) (see
     ``dronegates_jax.env.core.observation``). Action: Box(-1, 1, (3,), float32),
     velocity as a fraction of v_max per axis. ``info`` holds the core env's
     info (success, crashed, gates_passed, the reward terms, pred_error, ...)

@@ -17,7 +17,7 @@ calls ``step_env`` with the first half and, where the episode ended, swaps in
 ``reset_env(second half)``: a freshly drawn course every episode (the core
 env ``dg.step`` has no auto-reset; a finished core state stays terminal).
 
-Episode ends, mapped as ``brax_env`` and ``gym_env`` map them:
+Episode ends, mapped as ``brax_env`` maps them (``gym_env`` always reports the time limit as ``truncated``):
 
 - ``terminated``: success, a crash (boundary, missed gate) or an infeasible
   path; with a timeout penalty (``penalty_timeout != 0``, the fast preset)
