@@ -13,6 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Callable
 
+from dronegates_jax.runtime import distributed
 from dronegates_jax.runtime.errors import fail  # noqa: F401  (the commands take it from here)
 
 
@@ -21,6 +22,14 @@ def skip_final_collection() -> None:
     collection over JAX's and Brax's objects is a noticeable part of a short
     run; frozen objects are skipped (every output file is already closed)."""
     gc.freeze()
+
+
+def run_command(main: Callable[[], int]) -> int:
+    """A command's ``main`` under the multi-process exit handling
+    (``distributed.run_main``); returns the exit status."""
+    code = distributed.run_main(main)
+    skip_final_collection()
+    return code
 
 
 def unwritable(out: Path) -> str | None:

@@ -21,7 +21,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, skip_final_collection, unwritable
+from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, run_command, unwritable
 from dronegates_jax.runtime import distributed
 
 SWEEPS = ("speed",)
@@ -143,11 +143,8 @@ def main(argv=None) -> int:
 
 
 def run() -> int:
-    """The ``eval.py`` / ``dronegates-eval`` command: ``main`` under the
-    multi-process exit handling; returns the exit status."""
-    code = distributed.run_main(main)
-    skip_final_collection()
-    return code
+    """The ``eval.py`` / ``dronegates-eval`` command; returns the exit status."""
+    return run_command(main)
 
 
 if __name__ == "__main__":

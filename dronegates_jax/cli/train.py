@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, skip_final_collection, unwritable
+from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, run_command, unwritable
 from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS
 from dronegates_jax.constants import OBS_MODES
 from dronegates_jax.runtime import distributed
@@ -178,11 +178,8 @@ def overrides(args) -> dict:
 
 
 def run() -> int:
-    """The ``train.py`` / ``dronegates-train`` command: ``main`` under the
-    multi-process exit handling; returns the exit status."""
-    code = distributed.run_main(main)
-    skip_final_collection()
-    return code
+    """The ``train.py`` / ``dronegates-train`` command; returns the exit status."""
+    return run_command(main)
 
 
 if __name__ == "__main__":
