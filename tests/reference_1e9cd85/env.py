@@ -15,9 +15,9 @@ import jax.numpy as jnp
 from flax import struct
 
 from reference_1e9cd85 import gates as gates_lib
-from dronegates_jax import trajectory
+from dronegates_jax.env import trajectory  # unchanged since 1e9cd85: imported, not copied
 from reference_1e9cd85 import imm
-from dronegates_jax.geometry import gate_crossing, is_inside_boundaries
+from dronegates_jax.env.geometry import gate_crossing, is_inside_boundaries
 from dronegates_jax.params import HORIZON_GRID, EnvParams
 
 OBS_SIZE = 20
