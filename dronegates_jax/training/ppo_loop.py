@@ -14,7 +14,7 @@ exactly as if it had never stopped.
 
 This module holds the loop (the first state, the rollout, the epoch, the
 compiled programs); ppo_settings.py, ppo_state.py, ppo_rollout.py and
-ppo_update.py its parts, whose names it re-exports.
+ppo_loss.py / ppo_update.py its parts, whose names it re-exports.
 
 Shapes: ``D`` local devices, ``N`` envs in all (``N / D`` per device; with
 ``P`` processes (jax.distributed), as in ppo.train, ``N / (D * P)`` per device:
@@ -41,7 +41,8 @@ from dronegates_jax.training.ppo_rollout import CourseSchedule, collect_step
 from dronegates_jax.training.ppo_settings import AXIS, LEARNING_RATE_SCHEDULES, PPOSettings, check_loop
 from dronegates_jax.training.ppo_state import (LoopState, TrainingState, gather_processes, state_from_bytes,
                                                state_to_bytes, unreplicate)
-from dronegates_jax.training.ppo_update import learn_step, make_loss_and_grad, make_loss_fn, make_optimizer
+from dronegates_jax.training.ppo_loss import make_loss_and_grad, make_loss_fn
+from dronegates_jax.training.ppo_update import learn_step, make_optimizer
 
 __all__ = ["AXIS", "LEARNING_RATE_SCHEDULES", "LoopOptions", "LoopState", "PPOLoop", "PPOSettings", "TrainingState"]
 
