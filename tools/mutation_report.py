@@ -1,8 +1,8 @@
 """The mutation run's targets and its report (tools/mutation.sh drives it).
 
-``--names TARGET`` prints the mutants of TARGET (geometry, imm, env or all)
-that have no result yet, generating them first (mutmut's own generation) when
-mutants/ does not hold them. ``--out FILE`` writes the report: every target
+``--names TARGET`` prints the mutants of TARGET (a module of TARGETS, such as
+env.crossing, or all) that have no result yet, generating them first (mutmut's
+own generation) when mutants/ does not hold them. ``--out FILE`` writes the report: every target
 mutant's status (mutmut's exit codes), the score killed / (total -
 equivalent), and each mutant that was not killed with its diff and, where it
 is one, why it is equivalent (EQUIVALENT below: a change no test can see,
@@ -25,12 +25,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MUTANTS = ROOT / "mutants" / "dronegates_jax"
 
-# The reward / termination / observation functions of env.py (and the crossing
-# time the observation carries); reset, the sensor model and the filter's
-# configuration are not targets.
-ENV_FUNCTIONS = ("step", "observation", "_target", "_lateral_potential", "lateral_shortfall",
-                 "paper_horizon", "reach_excess", "intercept", "intercept_at_rest", "_oracle_intercept", "_crossing_prediction")
-TARGETS = {"geometry": None, "imm": None, "env": ENV_FUNCTIONS}  # None: every function of the module
+# The rewritten step's kernels (issue 31), keyed by module path relative to the
+# package: the crossing search, fold, gate motion, observation, reward,
+# termination and target of env/, core.step, and the filter's models, Kalman
+# algebra and the IMM's update and prediction. None: every function of the
+# module; reset, the sensor model and the filter's configuration are not targets.
+IMM_FUNCTIONS = ("_mix", "init", "step", "estimate", "_per_axis_chain", "weighted_means", "prediction_table",
+                 "predict_path", "predict")
+TARGETS: dict[str, tuple[str, ...] | None] = {
+    "env.geometry": None, "env.fold": None, "env.gates": None, "env.crossing": None, "env.observation": None,
+    "env.reward": None, "env.termination": None, "env.target": None, "env.core": ("step",),
+    "filters.models": None, "filters.kalman": None, "filters.imm": IMM_FUNCTIONS,
+}
+
+
+def source_file(module: str) -> Path:
+    """mutants/dronegates_jax/<module as a path>.py"""
+    return MUTANTS / (module.replace(".", "/") + ".py")
+
 
 STATUS = {1: "killed", 3: "killed", 0: "survived", 5: "no tests", 33: "no tests", 34: "skipped",
           35: "suspicious", 36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout",
@@ -101,7 +113,7 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
 
 def mutant_functions(module: str) -> dict[str, str]:
     """mutant name -> its function's name (class methods as Class.method)."""
-    path = MUTANTS / f"{module}.py"
+    path = source_file(module)
     out = {}
     for m in re.finditer(r"^\s*def (x_(\w+?)__mutmut_\d+|x\u01c1(\w+)\u01c1(\w+?)__mutmut_\d+)\(",
                          path.read_text(), re.M):
@@ -114,7 +126,7 @@ def results() -> dict[str, int | None]:
     """mutant name -> mutmut's exit code (None: not run), over every target module."""
     codes = {}
     for module in TARGETS:
-        meta = MUTANTS / f"{module}.py.meta"
+        meta = source_file(module).with_suffix(".py.meta")
         codes.update(json.loads(meta.read_text())["exit_code_by_key"] if meta.is_file() else {})
     return codes
 
@@ -167,7 +179,7 @@ def generate() -> None:
 
 def diff(name: str, module: str) -> tuple[str, str]:
     """(original line(s), mutated line(s)) of mutant ``name``."""
-    source = (MUTANTS / f"{module}.py").read_text()
+    source = source_file(module).read_text()
     mangled, _, _ = name.rpartition(".")[2].partition("__mutmut_")
 
     def body(fn_name):
@@ -216,7 +228,7 @@ def report(seconds: int | None) -> dict:
         m["score_95"] = wilson(m["killed"], scored)  # a sample's spread (exact when every mutant ran)
     return {
         "tool": f"mutmut {metadata.version('mutmut')}", "command": "bash tools/mutation.sh",
-        "targets": {"geometry": "every function", "imm": "every function", "env": list(ENV_FUNCTIONS)},
+        "targets": {m: "every function" if fns is None else list(fns) for m, fns in TARGETS.items()},
         "tests": "pyproject.toml [tool.mutmut] pytest_add_cli_args_test_selection; per mutant, the tests that "
                  "reach its function, stopping at the first failure",
         "run_seconds": seconds, "total": len(chosen), "checked": checked, "by_status": counts,
@@ -232,14 +244,14 @@ def report(seconds: int | None) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--names", default=None, help="print the unrun mutants of geometry, imm, env or all")
+    ap.add_argument("--names", default=None, help="print the unrun mutants of one TARGETS module (env.crossing, ...) or all")
     ap.add_argument("--sample", type=int, default=0,
                     help="with --names: a random sample of this many mutants of each module (seed 0; 0: all)")
     ap.add_argument("--seconds", type=int, default=None)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     if args.names:
-        if not (MUTANTS / "env.py").is_file():
+        if not all(source_file(m).is_file() for m in TARGETS):
             generate()
         codes = results()
         names = [n for n in sample(targets(args.names), args.sample) if codes.get(n) is None]
