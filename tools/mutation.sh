@@ -1,18 +1,23 @@
 #!/usr/bin/env bash
-# Mutation run (issue 19): mutmut over geometry.py, imm.py and the reward /
-# termination / observation functions of env.py, against the tests of those
-# modules (tests/test_geometry.py, test_imm.py, test_env.py: pyproject's
-# [tool.mutmut]). Writes tools/results/mutation.json: every mutant's
-# status, the score killed / (total - equivalent), the run time, and each
-# surviving mutant with its diff and why it is equivalent (or that it is not).
+# Mutation run (issues 19, 31): mutmut over the step's kernels, the crossing
+# search, fold, gate motion, observation, reward, termination and target of
+# env/ and core.step, and the filter's models, Kalman algebra and the IMM's
+# update and prediction (tools/mutation_report.py's TARGETS), against the
+# tests that reach them (tests/test_geometry.py, test_imm.py, test_env.py,
+# test_trajectory.py, test_gates.py, test_oracles_gates.py,
+# test_oracles_step.py: pyproject's [tool.mutmut]). Writes
+# tools/results/mutation.json: every mutant's status, the score killed /
+# (total - equivalent) with its 95 % interval, overall and per module, the run
+# time, and each mutant not killed with its diff and why it is equivalent (or
+# that it is not).
 #
-#   bash tools/mutation.sh              # the whole run (hours on 2 busy cores)
-#   bash tools/mutation.sh geometry     # one target: geometry, imm or env
+#   bash tools/mutation.sh                # the whole run (many hours on 2 busy cores)
+#   bash tools/mutation.sh env.crossing   # one TARGETS module, or all
 #   MUTATION_CHILDREN=4 bash tools/mutation.sh   # parallel workers (default: the cores)
-#   MUTATION_SAMPLE=150 bash tools/mutation.sh    # a random 150 mutants a module (seed 0)
+#   MUTATION_SAMPLE=30 bash tools/mutation.sh    # a random 30 mutants a module (seed 0)
 #
-# The whole run is ~1,900 mutants (geometry 58, imm ~940, env's targets ~880)
-# at 0.2-0.35 a second on 2 cores: 1.5-2.5 hours. A sample estimates the score
+# The whole run is ~2,840 mutants (env.gates ~790, env.crossing ~530,
+# filters.imm ~430, the others 25-250 each). A sample estimates the score
 # (mutation.json gives its 95 % interval); the not-killed mutants it lists are
 # those of the sample.
 #

@@ -51,61 +51,54 @@ KILLED = {"killed", "timeout", "segfault"}  # a test failed, hung or crashed: th
 
 # Reasons that several mutants share.
 _FLOAT32_DEFAULT = "zeros of the default float dtype, float32 with float64 disabled (the env's setting)"
-_NONE_IS_FALSE = "None is falsy like False: _target takes the same branch (the measured centre)"
+_NONE_IS_FALSE = "None is falsy like False: target() takes the same branch (the measured centre)"
+_CLAMPED_INDEX = ("gates_passed <= num_gates, so the index is at most num_gates, which JAX's gather clamps to "
+                  "num_gates - 1: the same gate, and after the last gate the end point is used instead")
 
 # (module, function, the original line's text, the mutated line's text) -> why no test can tell.
 EQUIVALENT: list[tuple[str, str, str, str, str]] = [
-    ("geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0)", "jnp.where(crossed, dx, 2.0)",
+    ("env.geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0)", "jnp.where(crossed, dx, 2.0)",
      "the divisor used where the segment does not cross the plane; its quotient is discarded by the outer "
      "where (any non-zero value)"),
-    ("geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0), 0.0)", "jnp.where(crossed, dx, 1.0), 1.0)",
+    ("env.geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0), 0.0)", "jnp.where(crossed, dx, 1.0), 1.0)",
      "the crossing fraction where the segment does not cross; passed is crossed & ..., so it never counts"),
-    ("env", "_target", "params.num_gates - 1)", "params.num_gates + 1)",
-     "gates_passed <= num_gates, so the index is at most num_gates, which JAX's gather clamps to num_gates - 1: "
-     "the same gate, and after the last gate the end point is used instead"),
-    ("env", "step", "jnp.asarray(action, jnp.float32)", "jnp.asarray(action, None)",
+    ("env.target", "target", "params.num_gates - 1)", "params.num_gates + 1)", _CLAMPED_INDEX),
+    ("env.crossing", "crossing_prediction", "params.num_gates - 1)", "params.num_gates + 1)", _CLAMPED_INDEX),
+    ("env.core", "step", "jnp.asarray(action, jnp.float32)", "jnp.asarray(action, None)",
      "with float64 disabled (the env's float32 setting, JAX's default) a float action is float32 either way, "
      "and an integer one clipped to [-1, 1] moves the drone by the same float32 amounts"),
-    ("env", "step", ".astype(jnp.float32)", ".astype(None)",
-     "astype(None) is the default float dtype, float32 with float64 disabled (the env's setting)"),
-    ("env", "observation", "true=False)", "true=None)",
-     _NONE_IS_FALSE),
-    ("env", "reach_excess", "true=False)", "true=None)",
-     _NONE_IS_FALSE),
-    ("env", "step", "jnp.minimum(gates_passed, G - 1)", "jnp.minimum(gates_passed, G + 1)",
-     "gates_passed <= G, and JAX's gather clamps an index past the end to G - 1: the same gate"),
-    ("env", "observation", "jnp.asarray(p, jnp.float32)", "jnp.asarray(p, None)",
-     "the parts are float32 or small integers (gates passed) with float64 disabled; concatenate promotes them "
-     "to float32, the same numbers"),
-    ("env", "_oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), None)",
+    ("env.observation", "observation", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "reach_excess", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "paper_horizon", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "search_window", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), None)",
      _FLOAT32_DEFAULT),
-    ("env", "_oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
+    ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
      _FLOAT32_DEFAULT),
-    ("env", "_oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),",
-     _FLOAT32_DEFAULT),
-    ("imm", "_cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
+    ("env.crossing", "oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),", _FLOAT32_DEFAULT),
+    ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
      "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
-    ("imm", "_apply_F", "isinstance(f, float) and f == 1.0", "and False",
+    ("filters.kalman", "apply_F", "isinstance(f, float) and f == 1.0", "and False",
      "the shortcut skips a product by the Python float 1.0; without it f * b is b exactly"),
-    ("imm", "_apply_F", "f == 1.0 else", "f == 2.0 else",
+    ("filters.kalman", "apply_F", "f == 1.0 else", "f == 2.0 else",
      "F3 holds no Python float 2.0 (its constant entries are 0.0 and 1.0): the shortcut is never taken, and "
      "1.0 * b is b exactly"),
-    ("imm", "_condition_on", "axis=-1)", "axis=+1)",
-     "K * resid is (6, 2) (one model, unbatched: step loops over the models, vmap adds no axis inside): "
+    ("filters.kalman", "condition_on", "axis=-1)", "axis=+1)",
+     "K * resid is (6, 2) (one model, unbatched: imm.step loops over the models, vmap adds no axis inside): "
      "axis 1 is axis -1"),
-    ("imm", "_f3", "jnp.where(tiny, 1.0, x)", "jnp.where(tiny, 2.0, x)",
+    ("filters.models", "f3", "jnp.where(tiny, 1.0, x)", "jnp.where(tiny, 2.0, x)",
      "the stand-in for x where |x| < 0.01, used only by the branch jnp.where(tiny, series, ...) discards there "
      "(any value that is not 0 keeps that branch finite, its gradient too)"),
-    ("imm", "predict", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, )",
+    ("filters.imm", "predict", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, )",
      "k * dt is cast to dtype afterwards: a product of two float32 numbers is exact in float64, so rounding it "
      "once to float32 gives the correctly rounded float32 product, the same number"),
-    ("imm", "_transition_matrix", "dt.dtype), jnp.eye", "None), jnp.eye",
+    ("filters.models", "transition_matrix", "dt.dtype), jnp.eye", "None), jnp.eye",
      "F's entries are computed from dt (and the rate) and already have dt's dtype when the settings share one "
      "dtype (the float32 defaults, or float64 throughout); only mixed-dtype settings could tell"),
-    ("imm", "model_matrices", "jnp.asarray(cfg.meas_std, F.dtype)", "jnp.asarray(cfg.meas_std, None)",
-     "multiplied by an eye of F's dtype, and step casts R to the filter's dtype: the same R whenever the "
+    ("filters.models", "model_matrices", "jnp.asarray(cfg.meas_std, F.dtype)", "jnp.asarray(cfg.meas_std, None)",
+     "multiplied by an eye of F's dtype, and imm.step casts R to the filter's dtype: the same R whenever the "
      "settings share one dtype"),
-    ("imm", "prediction_table", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, None)",
+    ("filters.imm", "prediction_table", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, None)",
      "ts is arange(dtype) * dt, then every entry is cast to dtype (jnp.asarray(v, dtype)): the same table "
      "when dt has dtype's precision (the float32 defaults)"),
 ]
