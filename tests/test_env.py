@@ -680,6 +680,16 @@ def test_intercept_at_rest_is_the_search_over_a_constant_path():
     assert len(set(ks)) > 10 and any(k == 5.0 for k, c in zip(ks, caps) if c == 5.5)  # the cases vary
 
 
+def test_intercept_at_rest_past_the_grid_stops_at_its_last_row():
+    # A cap past the grid (unvalidated params, as a traced override can give)
+    # and a gate out of reach: 4.5 m of lateral gap at 0.1 * 0.1 m a step is
+    # ~450 steps, so the least-missed crossing time is the grid's last row.
+    p = static_params(max_horizon=300.0, drone_speed_mult=0.1)
+    s = hand_state(p, (1.0, 0.0, 1.5), gate_yz=((5.0, 1.5),) * 3)
+    k = jax.jit(env_lib.intercept_at_rest)(jnp.asarray([5.0, 1.5], jnp.float32), s, env_lib._as_jax(p))
+    assert float(k) == 127.0 == env_lib.HORIZON_GRID - 1
+
+
 def test_intercept_of_an_approaching_path_by_hand():
     # The predicted centre comes 0.05 m a step closer in y from 1 m to the side:
     # lateral need 10 - 0.5 k steps, x needs 0.5 / 0.15 = 3.3: the earliest k

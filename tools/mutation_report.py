@@ -76,6 +76,8 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
     ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
      _FLOAT32_DEFAULT),
     ("env.crossing", "oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),", _FLOAT32_DEFAULT),
+    ("filters.kalman", "reflect", "P * sign[:, None] * sign[None, :]", "P / sign[:, None] * sign[None, :]",
+     "sign is +1 or -1 (a float of m's dtype), and dividing by +-1 is multiplying by it, exactly"),
     ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
      "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
     ("filters.kalman", "apply_F", "isinstance(f, float) and f == 1.0", "and False",
@@ -176,13 +178,13 @@ def diff(name: str, module: str) -> tuple[str, str]:
     mangled, _, _ = name.rpartition(".")[2].partition("__mutmut_")
 
     def body(fn_name):
-        m = re.search(rf"^(\s*)def {re.escape(fn_name)}\(.*?(?=^\1(?:def |@|\S)|\Z)", source, re.M | re.S)
+        m = re.search(rf"^([ \t]*)def {re.escape(fn_name)}\(.*?(?=^\1(?:def |@|\S)|\Z)", source, re.M | re.S)
         return m.group(0).splitlines()[1:] if m else []
 
     orig, mutated = body(f"{mangled}__mutmut_orig"), body(name.rpartition(".")[2])
     lines = list(difflib.ndiff(orig, mutated))
-    minus = [ln.strip() for ln in lines if ln.startswith("- ")]
-    plus = [ln.strip() for ln in lines if ln.startswith("+ ")]
+    minus = [ln.strip() for ln in lines if ln.startswith("- ") and ln[2:].strip()]
+    plus = [ln.strip() for ln in lines if ln.startswith("+ ") and ln[2:].strip()]
     return " / ".join(m[2:] for m in minus), " / ".join(p[2:] for p in plus)
 
 
