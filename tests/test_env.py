@@ -94,6 +94,25 @@ def test_success_needs_every_gate_then_the_end_area():
     assert not bool(done) and not bool(info["success"])
 
 
+def test_landing_exactly_on_the_end_line_is_a_success():
+    # x speed 0.25 m/s, dt 1 s: from 9.25 the drone lands on x = end_x = 9.5
+    # exactly (all numbers exact in float32); x >= end_x is the success.
+    p = static_params(v_max=(0.25, 0.10, 0.10))
+    _, _, _, done, info = step_once(hand_state(p, (9.25, 2.5, 1.5), gates_passed=3), FWD, p)
+    assert bool(done) and bool(info["success"]) and int(info["outcome"]) == env_lib.SUCCESS
+
+
+def test_after_the_last_gate_its_plane_no_longer_counts():
+    # Every gate passed, the drone flies back across the last gate's plane
+    # (x = 7.5) 2 m beside its ring: no gate is active, so neither a miss nor
+    # a pass; it keeps flying.
+    p = static_params()
+    _, s2, _, done, info = step_once(hand_state(p, (7.55, 0.5, 1.5), gates_passed=3), -FWD, p)
+    assert float(s2.pos[0]) < 7.5 and not bool(done) and not bool(info["crashed"])
+    assert int(info["outcome"]) == env_lib.RUNNING and int(info["gates_passed"]) == 3
+    assert not bool(info["gate_passed"])
+
+
 def test_gates_count_only_in_order():
     p = static_params()
     # Gate 0 (x = 3.5) is active; flying through gate 1's ring (x = 5.5) does not count.
