@@ -498,6 +498,16 @@ def test_forward_term_needs_the_move_within_forward_cos_min_of_the_gate(cos_min,
     assert float(info["r_forward"]) == 0.0
 
 
+def test_a_move_at_right_angles_to_the_gate_earns_no_forward_term():
+    # to the gate (0.5, 0.5, 0) m, the move (0.5, -0.5, 0) m onto its plane: cos
+    # is exactly 0, not > forward_cos_min = 0, so no r_forward though the move
+    # reaches the plane; turned a little towards the gate it earns it.
+    p = static_params(v_max=(0.5, 0.5, 0.5))
+    s = hand_state(p, (3.0, 2.0, 1.5))
+    assert float(step_once(s, [1.0, -1.0, 0.0], p)[4]["r_forward"]) == 0.0
+    assert float(step_once(s, [1.0, -0.5, 0.0], p)[4]["r_forward"]) == 0.5
+
+
 # --- sensing: dropout, meas_age, the gate velocity, the filter's restarts ----------------
 
 
