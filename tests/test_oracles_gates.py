@@ -9,6 +9,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import dronegates_jax as dg
+from dronegates_jax.env import fold as fold_lib
 from dronegates_jax.env import gates as gl
 
 import oracles as orc
@@ -18,6 +19,7 @@ EPS32 = float(np.finfo(np.float32).eps)
 N_FOLD = 64  # points per fold call: one compile for every case
 
 fold = jax.jit(gl.fold)
+remainder = jax.jit(fold_lib.remainder)
 step = jax.jit(gl.step)
 rollout = jax.jit(jax.vmap(lambda g, k, p: gl.rollout_position(g, k, p), in_axes=(0, None, None)))
 
@@ -60,6 +62,23 @@ def test_fold_is_a_gate_bounced_wall_by_wall(box_y, box_z, radius, points):
     # spans not powers of two (the default's 4 and 2 are), at the walls, below lo
     # and whole periods away; a reference that walks the bounces in float64
     _check_fold(list(points) + _walls_and_multiples(box_y, box_z, radius), box_y, box_z, radius)
+
+
+def test_remainder_is_numpy_mod_bitwise_on_spans_not_powers_of_two():
+    # NumPy's float32 mod (fmodf, moved up by y where negative): the value
+    # remainder promises bit for bit (but for a zero's sign), on spans whose
+    # low half (Veltkamp's split) is not zero, x over +-1000 spans and near
+    # whole multiples of the span.
+    rng = np.random.default_rng(0)
+    for y in [2 * (5.0 - 2 * 0.37), 2 * (3.0 - 2 * 0.55), 0.3, 13.7, 1.0 / 3.0]:
+        y = np.float32(y)
+        m = rng.integers(-60, 60, 1024).astype(np.float32) * y
+        near = m + np.spacing(np.abs(m) + y) * rng.integers(-3, 4, m.size).astype(np.float32)
+        x = np.concatenate([rng.uniform(-1, 1, 3072) * rng.choice([1, 3, 30, 1000], 3072) * y,
+                            near]).astype(np.float32)
+        got = np.asarray(remainder(jnp.asarray(x), jnp.asarray(y)))
+        want = np.mod(x, y)
+        assert np.array_equal(got, want), (y, x[got != want][:4], got[got != want][:4], want[got != want][:4])
 
 
 def only(pattern, **kw):

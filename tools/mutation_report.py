@@ -71,6 +71,14 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
     ("env.crossing", "reach_excess", "true=False)", "true=None)", _NONE_IS_FALSE),
     ("env.crossing", "paper_horizon", "true=False)", "true=None)", _NONE_IS_FALSE),
     ("env.crossing", "search_window", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "search_window", "target(state, params, true=False)[0]", "target(state, params, true=True)[0]",
+     "only the target's x is used, params.gate_x[idx] (or end_x) whether the centre is the true or the measured"),
+    ("env.crossing", "reach_excess", "target(state, params, true=False)[0]", "target(state, params, true=True)[0]",
+     "only the target's x is used, params.gate_x[idx] (or end_x) whether the centre is the true or the measured"),
+    ("env.fold", "remainder", "c = _SPLIT * y", "c = _SPLIT / y",
+     "yh becomes y rounded to c's ulp instead of Veltkamp's 12-bit half; XLA:CPU contracts x - n yh and - n yl "
+     "into FMAs, each exact or rounded once whatever the split (|x - n yh| < 2 y needs few bits), so the value is "
+     "the same: no difference from the original over 2.5 M points on 9 spans (a backend without FMA could tell)"),
     ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), None)",
      _FLOAT32_DEFAULT),
     ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
