@@ -67,15 +67,15 @@ def test_fold_is_a_gate_bounced_wall_by_wall(box_y, box_z, radius, points):
 def test_remainder_is_numpy_mod_bitwise_on_spans_not_powers_of_two():
     # NumPy's float32 mod (fmodf, moved up by y where negative): the value
     # remainder promises bit for bit (but for a zero's sign), on spans whose
-    # low half (Veltkamp's split) is not zero, x over +-1000 spans and near
-    # whole multiples of the span.
+    # low half (Veltkamp's split) is not zero, x over +-1000 spans, near
+    # whole multiples of the span, tiny negatives and the first two spans below 0.
     rng = np.random.default_rng(0)
     for y in [2 * (5.0 - 2 * 0.37), 2 * (3.0 - 2 * 0.55), 0.3, 13.7, 1.0 / 3.0]:
         y = np.float32(y)
         m = rng.integers(-60, 60, 1024).astype(np.float32) * y
         near = m + np.spacing(np.abs(m) + y) * rng.integers(-3, 4, m.size).astype(np.float32)
-        x = np.concatenate([rng.uniform(-1, 1, 3072) * rng.choice([1, 3, 30, 1000], 3072) * y,
-                            near]).astype(np.float32)
+        x = np.concatenate([rng.uniform(-1, 1, 3072) * rng.choice([1, 3, 30, 1000], 3072) * y, near,
+                            -np.logspace(-30, 0, 200) * y, rng.uniform(-2, 0, 1848) * y]).astype(np.float32)
         got = np.asarray(remainder(jnp.asarray(x), jnp.asarray(y)))
         want = np.mod(x, y)
         assert np.array_equal(got, want), (y, x[got != want][:4], got[got != want][:4], want[got != want][:4])
