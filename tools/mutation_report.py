@@ -102,6 +102,10 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
     ("filters.imm", "predict", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, )",
      "k * dt is cast to dtype afterwards: a product of two float32 numbers is exact in float64, so rounding it "
      "once to float32 gives the correctly rounded float32 product, the same number"),
+    ("filters.imm", "prediction_table", "jnp.broadcast_to(jnp.asarray(v, dtype), ts.shape)",
+     "jnp.broadcast_to(jnp.asarray(v, ), ts.shape)",
+     "each v is an array of ts's dtype or a Python 0.0 / 1.0, which asarray makes weakly typed and jnp.stack "
+     "then gives the table's dtype (the other entries'): the same table, float64 enabled or not"),
     ("filters.models", "transition_matrix", "dt.dtype), jnp.eye", "None), jnp.eye",
      "F's entries are computed from dt (and the rate) and already have dt's dtype when the settings share one "
      "dtype (the float32 defaults, or float64 throughout); only mixed-dtype settings could tell"),
