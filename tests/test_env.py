@@ -719,6 +719,15 @@ def test_intercept_at_rest_past_the_grid_stops_at_its_last_row():
     assert float(k) == 127.0 == env_lib.HORIZON_GRID - 1
 
 
+def test_after_the_last_gate_only_the_distance_to_the_end_line_counts():
+    # every gate passed, 0.075 m before end_x = 9.5 at 0.15 m a step: half a
+    # step; the centre given, 2 m to the side, plays no part
+    p = static_params()
+    s = hand_state(p, (9.425, 0.5, 0.5), gates_passed=3)
+    excess = jax.jit(env_lib.reach_excess)(jnp.float32([0.0, 2.0]), jnp.float32([[4.0, 2.5]] * 2), s, env_lib._as_jax(p))
+    np.testing.assert_allclose(np.asarray(excess), [0.5, -1.5], atol=1e-5)
+
+
 def test_intercept_of_an_approaching_path_by_hand():
     # The predicted centre comes 0.05 m a step closer in y from 1 m to the side:
     # lateral need 10 - 0.5 k steps, x needs 0.5 / 0.15 = 3.3: the earliest k

@@ -88,6 +88,8 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
      "sign is +1 or -1 (a float of m's dtype), and dividing by +-1 is multiplying by it, exactly"),
     ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
      "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
+    ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 1, 2]",
+     "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
     ("filters.kalman", "apply_F", "isinstance(f, float) and f == 1.0", "and False",
      "the shortcut skips a product by the Python float 1.0; without it f * b is b exactly"),
     ("filters.kalman", "apply_F", "f == 1.0 else", "f == 2.0 else",
