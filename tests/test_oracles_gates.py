@@ -127,3 +127,13 @@ def test_rollout_position_is_k_steps_of_the_law():
             got = np.asarray(rollout(g, jnp.int32(k), p))
             for i in range(p.num_gates):
                 np.testing.assert_allclose(got[i], orc.gate_after(ref[i], k, p), atol=5e-4, err_msg=f"{pattern} k={k}")
+
+
+def test_a_fractional_horizon_rolls_out_whole_steps():
+    # paper mode's k is clipped to max_horizon, which may be fractional (5.5):
+    # the roll-out then counts whole steps, 9.5 -> 9, not 10
+    p, g = _course("bounce", 3.0, 5.0, 2)
+    host = jax.device_get(g)
+    got = np.asarray(rollout(g, jnp.float32(9.5), p))
+    for i in range(p.num_gates):
+        np.testing.assert_allclose(got[i], orc.gate_after(orc.gate_dict(host, i), 9, p), atol=5e-4)

@@ -84,9 +84,6 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
     ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
      _FLOAT32_DEFAULT),
     ("env.crossing", "oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),", _FLOAT32_DEFAULT),
-    ("env.gates", "rollout_position", "k = jnp.asarray(k, jnp.int32)", "k = jnp.asarray(k, )",
-     "k is only compared (i < k, k > 0, the minimum with k_max); every caller passes a whole number of steps "
-     "(an int, or a float32 from round / ceil / argmin), for which the comparisons are the same"),
     ("filters.kalman", "reflect", "P * sign[:, None] * sign[None, :]", "P / sign[:, None] * sign[None, :]",
      "sign is +1 or -1 (a float of m's dtype), and dividing by +-1 is multiplying by it, exactly"),
     ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
