@@ -607,6 +607,15 @@ def test_every_observation_slot_by_hand():
                                           8 / (72 * 0.1125)], atol=1e-6)
 
 
+def test_an_observation_part_that_misses_its_slot_is_refused_by_name():
+    from dronegates_jax.env.observation import _by_slot
+
+    with pytest.raises(ValueError, match=r"part of size 3 at 0 does not fill slot slice\(0, 2, None\)"):
+        _by_slot([(slice(0, 2), np.zeros(3, np.float32))])
+    with pytest.raises(ValueError, match=r"parts fill 2 of 20 slots"):
+        _by_slot([(slice(0, 2), np.zeros(2, np.float32))])
+
+
 def test_pace_is_clipped_to_full_speed_and_to_zero_past_the_plane():
     p = odd_course()
     # on the axis 0.05 m before the plane: one step, pace 0.05 / 0.1125
