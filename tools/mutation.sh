@@ -53,4 +53,4 @@ start=$(date +%s)
 "$PY" -m mutmut run --max-children "${MUTATION_CHILDREN:-$(nproc)}" \
     $("$PY" tools/mutation_report.py --names "${1:-all}" --sample "${MUTATION_SAMPLE:-0}") || true
 end=$(date +%s)
-"$PY" tools/mutation_report.py --seconds $((end - start)) --out tools/results/mutation.json
+"$PY" tools/mutation_report.py --seconds $((end - start)) --out tools/results/mutation.json ${MUTATION_NOTE:+--note "$MUTATION_NOTE"}

@@ -209,7 +209,7 @@ def explain(module: str, function: str, before: str, after: str) -> str | None:
     return None
 
 
-def report(seconds: int | None) -> dict:
+def report(seconds: int | None, note: str | None = None) -> dict:
     chosen = targets()
     codes = results()
     rows, counts = [], {}
@@ -240,7 +240,7 @@ def report(seconds: int | None) -> dict:
         "targets": {m: "every function" if fns is None else list(fns) for m, fns in TARGETS.items()},
         "tests": "pyproject.toml [tool.mutmut] pytest_add_cli_args_test_selection; per mutant, the tests that "
                  "reach its function, stopping at the first failure",
-        "run_seconds": seconds, "total": len(chosen), "checked": checked, "by_status": counts,
+        "run_seconds": seconds, "note": note, "total": len(chosen), "checked": checked, "by_status": counts,
         "killed": killed, "equivalent": equivalent,
         "score": round(killed / max(checked - equivalent, 1), 4),
         "score_95": wilson(killed, checked - equivalent),
@@ -258,6 +258,7 @@ def main(argv=None) -> int:
                     help="with --names: a random sample of this many mutants of each module (seed 0; 0: all)")
     ap.add_argument("--seconds", type=int, default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--note", default=None, help="how the run went (sample, stops, reruns), kept in the report")
     args = ap.parse_args(argv)
     if args.names:
         if not all(source_file(m).is_file() for m in TARGETS):
@@ -266,7 +267,7 @@ def main(argv=None) -> int:
         names = [n for n in sample(targets(args.names), args.sample) if codes.get(n) is None]
         print(" ".join(sorted(names)) if names else "--help")  # --help: nothing left to run
         return 0
-    out = report(args.seconds)
+    out = report(args.seconds, args.note)
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"mutation score {100 * out['score']:.1f} % ({out['killed']} killed of {out['checked']} checked, "
