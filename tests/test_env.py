@@ -103,14 +103,16 @@ def test_landing_exactly_on_the_end_line_is_a_success():
 
 
 def test_after_the_last_gate_its_plane_no_longer_counts():
-    # Every gate passed, the drone flies back across the last gate's plane
-    # (x = 7.5) 2 m beside its ring: no gate is active, so neither a miss nor
-    # a pass; it keeps flying.
+    # Every gate passed, the drone steps back behind the last gate's plane
+    # (x = 7.5) and forwards across it again, 2 m beside its ring: no gate is
+    # active, so neither a miss nor a pass; it keeps flying.
     p = static_params()
-    _, s2, _, done, info = step_once(hand_state(p, (7.55, 0.5, 1.5), gates_passed=3), -FWD, p)
-    assert float(s2.pos[0]) < 7.5 and not bool(done) and not bool(info["crashed"])
-    assert int(info["outcome"]) == env_lib.RUNNING and int(info["gates_passed"]) == 3
-    assert not bool(info["gate_passed"])
+    s = hand_state(p, (7.55, 0.5, 1.5), gates_passed=3)
+    for action in (-FWD, FWD):
+        _, s, _, done, info = step_once(s, action, p)
+        assert not bool(done) and not bool(info["crashed"]) and not bool(info["gate_passed"])
+        assert int(info["outcome"]) == env_lib.RUNNING and int(info["gates_passed"]) == 3
+    assert float(s.pos[0]) > 7.5
 
 
 def test_gates_count_only_in_order():
