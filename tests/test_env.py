@@ -94,6 +94,27 @@ def test_success_needs_every_gate_then_the_end_area():
     assert not bool(done) and not bool(info["success"])
 
 
+def test_landing_exactly_on_the_end_line_is_a_success():
+    # x speed 0.25 m/s, dt 1 s: from 9.25 the drone lands on x = end_x = 9.5
+    # exactly (all numbers exact in float32); x >= end_x is the success.
+    p = static_params(v_max=(0.25, 0.10, 0.10))
+    _, _, _, done, info = step_once(hand_state(p, (9.25, 2.5, 1.5), gates_passed=3), FWD, p)
+    assert bool(done) and bool(info["success"]) and int(info["outcome"]) == env_lib.SUCCESS
+
+
+def test_after_the_last_gate_its_plane_no_longer_counts():
+    # Every gate passed, the drone steps back behind the last gate's plane
+    # (x = 7.5) and forwards across it again, 2 m beside its ring: no gate is
+    # active, so neither a miss nor a pass; it keeps flying.
+    p = static_params()
+    s = hand_state(p, (7.55, 0.5, 1.5), gates_passed=3)
+    for action in (-FWD, FWD):
+        _, s, _, done, info = step_once(s, action, p)
+        assert not bool(done) and not bool(info["crashed"]) and not bool(info["gate_passed"])
+        assert int(info["outcome"]) == env_lib.RUNNING and int(info["gates_passed"]) == 3
+    assert float(s.pos[0]) > 7.5
+
+
 def test_gates_count_only_in_order():
     p = static_params()
     # Gate 0 (x = 3.5) is active; flying through gate 1's ring (x = 5.5) does not count.
@@ -479,6 +500,16 @@ def test_forward_term_needs_the_move_within_forward_cos_min_of_the_gate(cos_min,
     assert float(info["r_forward"]) == 0.0
 
 
+def test_a_move_at_right_angles_to_the_gate_earns_no_forward_term():
+    # to the gate (0.5, 0.5, 0) m, the move (0.5, -0.5, 0) m onto its plane: cos
+    # is exactly 0, not > forward_cos_min = 0, so no r_forward though the move
+    # reaches the plane; turned a little towards the gate it earns it.
+    p = static_params(v_max=(0.5, 0.5, 0.5))
+    s = hand_state(p, (3.0, 2.0, 1.5))
+    assert float(step_once(s, [1.0, -1.0, 0.0], p)[4]["r_forward"]) == 0.0
+    assert float(step_once(s, [1.0, -0.5, 0.0], p)[4]["r_forward"]) == 0.5
+
+
 # --- sensing: dropout, meas_age, the gate velocity, the filter's restarts ----------------
 
 
@@ -576,6 +607,15 @@ def test_every_observation_slot_by_hand():
     np.testing.assert_allclose(obs[3:10], [2 * 11 / 12 - 1, 0.0, 0.0, 8 / 12, expect[7], 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(obs[10:], [0.0, 0.0, 2 * 8 / 12, 0.0, 0.0, 0.72, 1.0, 0.05, 0.0,
                                           8 / (72 * 0.1125)], atol=1e-6)
+
+
+def test_an_observation_part_that_misses_its_slot_is_refused_by_name():
+    from dronegates_jax.env.observation import _by_slot
+
+    with pytest.raises(ValueError, match=r"part of size 3 at 0 does not fill slot slice\(0, 2, None\)"):
+        _by_slot([(slice(0, 2), np.zeros(3, np.float32))])
+    with pytest.raises(ValueError, match=r"parts fill 2 of 20 slots"):
+        _by_slot([(slice(0, 2), np.zeros(2, np.float32))])
 
 
 def test_pace_is_clipped_to_full_speed_and_to_zero_past_the_plane():
@@ -678,6 +718,25 @@ def test_intercept_at_rest_is_the_search_over_a_constant_path():
         ks.append(k)
         caps.append(cap)
     assert len(set(ks)) > 10 and any(k == 5.0 for k, c in zip(ks, caps) if c == 5.5)  # the cases vary
+
+
+def test_intercept_at_rest_past_the_grid_stops_at_its_last_row():
+    # A cap past the grid (unvalidated params, as a traced override can give)
+    # and a gate out of reach: 4.5 m of lateral gap at 0.1 * 0.1 m a step is
+    # ~450 steps, so the least-missed crossing time is the grid's last row.
+    p = static_params(max_horizon=300.0, drone_speed_mult=0.1)
+    s = hand_state(p, (1.0, 0.0, 1.5), gate_yz=((5.0, 1.5),) * 3)
+    k = jax.jit(env_lib.intercept_at_rest)(jnp.asarray([5.0, 1.5], jnp.float32), s, env_lib._as_jax(p))
+    assert float(k) == 127.0 == env_lib.HORIZON_GRID - 1
+
+
+def test_after_the_last_gate_only_the_distance_to_the_end_line_counts():
+    # every gate passed, 0.075 m before end_x = 9.5 at 0.15 m a step: half a
+    # step; the centre given, 2 m to the side, plays no part
+    p = static_params()
+    s = hand_state(p, (9.425, 0.5, 0.5), gates_passed=3)
+    excess = jax.jit(env_lib.reach_excess)(jnp.float32([0.0, 2.0]), jnp.float32([[4.0, 2.5]] * 2), s, env_lib._as_jax(p))
+    np.testing.assert_allclose(np.asarray(excess), [0.5, -1.5], atol=1e-5)
 
 
 def test_intercept_of_an_approaching_path_by_hand():

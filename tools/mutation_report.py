@@ -1,8 +1,8 @@
 """The mutation run's targets and its report (tools/mutation.sh drives it).
 
-``--names TARGET`` prints the mutants of TARGET (geometry, imm, env or all)
-that have no result yet, generating them first (mutmut's own generation) when
-mutants/ does not hold them. ``--out FILE`` writes the report: every target
+``--names TARGET`` prints the mutants of TARGET (a module of TARGETS, such as
+env.crossing, or all) that have no result yet, generating them first (mutmut's
+own generation) when mutants/ does not hold them. ``--out FILE`` writes the report: every target
 mutant's status (mutmut's exit codes), the score killed / (total -
 equivalent), and each mutant that was not killed with its diff and, where it
 is one, why it is equivalent (EQUIVALENT below: a change no test can see,
@@ -25,12 +25,24 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MUTANTS = ROOT / "mutants" / "dronegates_jax"
 
-# The reward / termination / observation functions of env.py (and the crossing
-# time the observation carries); reset, the sensor model and the filter's
-# configuration are not targets.
-ENV_FUNCTIONS = ("step", "observation", "_target", "_lateral_potential", "lateral_shortfall",
-                 "paper_horizon", "reach_excess", "intercept", "intercept_at_rest", "_oracle_intercept", "_crossing_prediction")
-TARGETS = {"geometry": None, "imm": None, "env": ENV_FUNCTIONS}  # None: every function of the module
+# The rewritten step's kernels (issue 31), keyed by module path relative to the
+# package: the crossing search, fold, gate motion, observation, reward,
+# termination and target of env/, core.step, and the filter's models, Kalman
+# algebra and the IMM's update and prediction. None: every function of the
+# module; reset, the sensor model and the filter's configuration are not targets.
+IMM_FUNCTIONS = ("_mix", "init", "step", "estimate", "_per_axis_chain", "weighted_means", "prediction_table",
+                 "predict_path", "predict")
+TARGETS: dict[str, tuple[str, ...] | None] = {
+    "env.geometry": None, "env.fold": None, "env.gates": None, "env.crossing": None, "env.observation": None,
+    "env.reward": None, "env.termination": None, "env.target": None, "env.core": ("step",),
+    "filters.models": None, "filters.kalman": None, "filters.imm": IMM_FUNCTIONS,
+}
+
+
+def source_file(module: str) -> Path:
+    """mutants/dronegates_jax/<module as a path>.py"""
+    return MUTANTS / (module.replace(".", "/") + ".py")
+
 
 STATUS = {1: "killed", 3: "killed", 0: "survived", 5: "no tests", 33: "no tests", 34: "skipped",
           35: "suspicious", 36: "timeout", 24: "timeout", -24: "timeout", 152: "timeout", 255: "timeout",
@@ -39,61 +51,70 @@ KILLED = {"killed", "timeout", "segfault"}  # a test failed, hung or crashed: th
 
 # Reasons that several mutants share.
 _FLOAT32_DEFAULT = "zeros of the default float dtype, float32 with float64 disabled (the env's setting)"
-_NONE_IS_FALSE = "None is falsy like False: _target takes the same branch (the measured centre)"
+_NONE_IS_FALSE = "None is falsy like False: target() takes the same branch (the measured centre)"
+_CLAMPED_INDEX = ("gates_passed <= num_gates, so the index is at most num_gates, which JAX's gather clamps to "
+                  "num_gates - 1: the same gate, and after the last gate the end point is used instead")
 
 # (module, function, the original line's text, the mutated line's text) -> why no test can tell.
 EQUIVALENT: list[tuple[str, str, str, str, str]] = [
-    ("geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0)", "jnp.where(crossed, dx, 2.0)",
+    ("env.geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0)", "jnp.where(crossed, dx, 2.0)",
      "the divisor used where the segment does not cross the plane; its quotient is discarded by the outer "
      "where (any non-zero value)"),
-    ("geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0), 0.0)", "jnp.where(crossed, dx, 1.0), 1.0)",
+    ("env.geometry", "gate_crossing", "jnp.where(crossed, dx, 1.0), 0.0)", "jnp.where(crossed, dx, 1.0), 1.0)",
      "the crossing fraction where the segment does not cross; passed is crossed & ..., so it never counts"),
-    ("env", "_target", "params.num_gates - 1)", "params.num_gates + 1)",
-     "gates_passed <= num_gates, so the index is at most num_gates, which JAX's gather clamps to num_gates - 1: "
-     "the same gate, and after the last gate the end point is used instead"),
-    ("env", "step", "jnp.asarray(action, jnp.float32)", "jnp.asarray(action, None)",
+    ("env.target", "target", "params.num_gates - 1)", "params.num_gates + 1)", _CLAMPED_INDEX),
+    ("env.crossing", "crossing_prediction", "params.num_gates - 1)", "params.num_gates + 1)", _CLAMPED_INDEX),
+    ("env.core", "step", "jnp.asarray(action, jnp.float32)", "jnp.asarray(action, None)",
      "with float64 disabled (the env's float32 setting, JAX's default) a float action is float32 either way, "
      "and an integer one clipped to [-1, 1] moves the drone by the same float32 amounts"),
-    ("env", "step", ".astype(jnp.float32)", ".astype(None)",
-     "astype(None) is the default float dtype, float32 with float64 disabled (the env's setting)"),
-    ("env", "observation", "true=False)", "true=None)",
-     _NONE_IS_FALSE),
-    ("env", "reach_excess", "true=False)", "true=None)",
-     _NONE_IS_FALSE),
-    ("env", "step", "jnp.minimum(gates_passed, G - 1)", "jnp.minimum(gates_passed, G + 1)",
-     "gates_passed <= G, and JAX's gather clamps an index past the end to G - 1: the same gate"),
-    ("env", "observation", "jnp.asarray(p, jnp.float32)", "jnp.asarray(p, None)",
-     "the parts are float32 or small integers (gates passed) with float64 disabled; concatenate promotes them "
-     "to float32, the same numbers"),
-    ("env", "_oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), None)",
+    ("env.observation", "observation", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "reach_excess", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "paper_horizon", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "search_window", "true=False)", "true=None)", _NONE_IS_FALSE),
+    ("env.crossing", "search_window", "target(state, params, true=False)[0]", "target(state, params, true=True)[0]",
+     "only the target's x is used, params.gate_x[idx] (or end_x) whether the centre is the true or the measured"),
+    ("env.crossing", "reach_excess", "target(state, params, true=False)[0]", "target(state, params, true=True)[0]",
+     "only the target's x is used, params.gate_x[idx] (or end_x) whether the centre is the true or the measured"),
+    ("env.fold", "remainder", "c = _SPLIT * y", "c = _SPLIT / y",
+     "yh becomes y rounded to c's ulp instead of Veltkamp's 12-bit half; XLA:CPU contracts x - n yh and - n yl "
+     "into FMAs, each exact or rounded once whatever the split (|x - n yh| < 2 y needs few bits), so the value is "
+     "the same: no difference from the original over 2.5 M points on 9 spans (a backend without FMA could tell)"),
+    ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), None)",
      _FLOAT32_DEFAULT),
-    ("env", "_oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
+    ("env.crossing", "oracle_intercept", "init = (jnp.zeros((), jnp.float32)", "init = (jnp.zeros((), )",
      _FLOAT32_DEFAULT),
-    ("env", "_oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),",
-     _FLOAT32_DEFAULT),
-    ("imm", "_cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
+    ("env.crossing", "oracle_intercept", "jnp.zeros((), jnp.float32),", "jnp.zeros((), ),", _FLOAT32_DEFAULT),
+    ("filters.kalman", "reflect", "P * sign[:, None] * sign[None, :]", "P / sign[:, None] * sign[None, :]",
+     "sign is +1 or -1 (a float of m's dtype), and dividing by +-1 is multiplying by it, exactly"),
+    ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 2, 1]",
      "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
-    ("imm", "_apply_F", "isinstance(f, float) and f == 1.0", "and False",
+    ("filters.kalman", "cholesky2", "S[..., 1, 1]", "S[..., 1, 2]",
+     "S is 2 x 2 and JAX's gather clamps index 2 to 1: the same element"),
+    ("filters.kalman", "apply_F", "isinstance(f, float) and f == 1.0", "and False",
      "the shortcut skips a product by the Python float 1.0; without it f * b is b exactly"),
-    ("imm", "_apply_F", "f == 1.0 else", "f == 2.0 else",
+    ("filters.kalman", "apply_F", "f == 1.0 else", "f == 2.0 else",
      "F3 holds no Python float 2.0 (its constant entries are 0.0 and 1.0): the shortcut is never taken, and "
      "1.0 * b is b exactly"),
-    ("imm", "_condition_on", "axis=-1)", "axis=+1)",
-     "K * resid is (6, 2) (one model, unbatched: step loops over the models, vmap adds no axis inside): "
+    ("filters.kalman", "condition_on", "axis=-1)", "axis=+1)",
+     "K * resid is (6, 2) (one model, unbatched: imm.step loops over the models, vmap adds no axis inside): "
      "axis 1 is axis -1"),
-    ("imm", "_f3", "jnp.where(tiny, 1.0, x)", "jnp.where(tiny, 2.0, x)",
+    ("filters.models", "f3", "jnp.where(tiny, 1.0, x)", "jnp.where(tiny, 2.0, x)",
      "the stand-in for x where |x| < 0.01, used only by the branch jnp.where(tiny, series, ...) discards there "
      "(any value that is not 0 keeps that branch finite, its gradient too)"),
-    ("imm", "predict", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, )",
+    ("filters.imm", "predict", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, )",
      "k * dt is cast to dtype afterwards: a product of two float32 numbers is exact in float64, so rounding it "
      "once to float32 gives the correctly rounded float32 product, the same number"),
-    ("imm", "_transition_matrix", "dt.dtype), jnp.eye", "None), jnp.eye",
+    ("filters.imm", "prediction_table", "jnp.broadcast_to(jnp.asarray(v, dtype), ts.shape)",
+     "jnp.broadcast_to(jnp.asarray(v, ), ts.shape)",
+     "each v is an array of ts's dtype or a Python 0.0 / 1.0, which asarray makes weakly typed and jnp.stack "
+     "then gives the table's dtype (the other entries'): the same table, float64 enabled or not"),
+    ("filters.models", "transition_matrix", "dt.dtype), jnp.eye", "None), jnp.eye",
      "F's entries are computed from dt (and the rate) and already have dt's dtype when the settings share one "
      "dtype (the float32 defaults, or float64 throughout); only mixed-dtype settings could tell"),
-    ("imm", "model_matrices", "jnp.asarray(cfg.meas_std, F.dtype)", "jnp.asarray(cfg.meas_std, None)",
-     "multiplied by an eye of F's dtype, and step casts R to the filter's dtype: the same R whenever the "
+    ("filters.models", "model_matrices", "jnp.asarray(cfg.meas_std, F.dtype)", "jnp.asarray(cfg.meas_std, None)",
+     "multiplied by an eye of F's dtype, and imm.step casts R to the filter's dtype: the same R whenever the "
      "settings share one dtype"),
-    ("imm", "prediction_table", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, None)",
+    ("filters.imm", "prediction_table", "jnp.asarray(cfg.dt, dtype)", "jnp.asarray(cfg.dt, None)",
      "ts is arange(dtype) * dt, then every entry is cast to dtype (jnp.asarray(v, dtype)): the same table "
      "when dt has dtype's precision (the float32 defaults)"),
 ]
@@ -101,7 +122,7 @@ EQUIVALENT: list[tuple[str, str, str, str, str]] = [
 
 def mutant_functions(module: str) -> dict[str, str]:
     """mutant name -> its function's name (class methods as Class.method)."""
-    path = MUTANTS / f"{module}.py"
+    path = source_file(module)
     out = {}
     for m in re.finditer(r"^\s*def (x_(\w+?)__mutmut_\d+|x\u01c1(\w+)\u01c1(\w+?)__mutmut_\d+)\(",
                          path.read_text(), re.M):
@@ -114,7 +135,7 @@ def results() -> dict[str, int | None]:
     """mutant name -> mutmut's exit code (None: not run), over every target module."""
     codes = {}
     for module in TARGETS:
-        meta = MUTANTS / f"{module}.py.meta"
+        meta = source_file(module).with_suffix(".py.meta")
         codes.update(json.loads(meta.read_text())["exit_code_by_key"] if meta.is_file() else {})
     return codes
 
@@ -167,17 +188,17 @@ def generate() -> None:
 
 def diff(name: str, module: str) -> tuple[str, str]:
     """(original line(s), mutated line(s)) of mutant ``name``."""
-    source = (MUTANTS / f"{module}.py").read_text()
+    source = source_file(module).read_text()
     mangled, _, _ = name.rpartition(".")[2].partition("__mutmut_")
 
     def body(fn_name):
-        m = re.search(rf"^(\s*)def {re.escape(fn_name)}\(.*?(?=^\1(?:def |@|\S)|\Z)", source, re.M | re.S)
+        m = re.search(rf"^([ \t]*)def {re.escape(fn_name)}\(.*?(?=^\1(?:def |@|\S)|\Z)", source, re.M | re.S)
         return m.group(0).splitlines()[1:] if m else []
 
     orig, mutated = body(f"{mangled}__mutmut_orig"), body(name.rpartition(".")[2])
     lines = list(difflib.ndiff(orig, mutated))
-    minus = [ln.strip() for ln in lines if ln.startswith("- ")]
-    plus = [ln.strip() for ln in lines if ln.startswith("+ ")]
+    minus = [ln.strip() for ln in lines if ln.startswith("- ") and ln[2:].strip()]
+    plus = [ln.strip() for ln in lines if ln.startswith("+ ") and ln[2:].strip()]
     return " / ".join(m[2:] for m in minus), " / ".join(p[2:] for p in plus)
 
 
@@ -188,7 +209,7 @@ def explain(module: str, function: str, before: str, after: str) -> str | None:
     return None
 
 
-def report(seconds: int | None) -> dict:
+def report(seconds: int | None, note: str | None = None) -> dict:
     chosen = targets()
     codes = results()
     rows, counts = [], {}
@@ -216,10 +237,10 @@ def report(seconds: int | None) -> dict:
         m["score_95"] = wilson(m["killed"], scored)  # a sample's spread (exact when every mutant ran)
     return {
         "tool": f"mutmut {metadata.version('mutmut')}", "command": "bash tools/mutation.sh",
-        "targets": {"geometry": "every function", "imm": "every function", "env": list(ENV_FUNCTIONS)},
+        "targets": {m: "every function" if fns is None else list(fns) for m, fns in TARGETS.items()},
         "tests": "pyproject.toml [tool.mutmut] pytest_add_cli_args_test_selection; per mutant, the tests that "
                  "reach its function, stopping at the first failure",
-        "run_seconds": seconds, "total": len(chosen), "checked": checked, "by_status": counts,
+        "run_seconds": seconds, "note": note, "total": len(chosen), "checked": checked, "by_status": counts,
         "killed": killed, "equivalent": equivalent,
         "score": round(killed / max(checked - equivalent, 1), 4),
         "score_95": wilson(killed, checked - equivalent),
@@ -232,20 +253,21 @@ def report(seconds: int | None) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--names", default=None, help="print the unrun mutants of geometry, imm, env or all")
+    ap.add_argument("--names", default=None, help="print the unrun mutants of one TARGETS module (env.crossing, ...) or all")
     ap.add_argument("--sample", type=int, default=0,
                     help="with --names: a random sample of this many mutants of each module (seed 0; 0: all)")
     ap.add_argument("--seconds", type=int, default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--note", default=None, help="how the run went (sample, stops, reruns), kept in the report")
     args = ap.parse_args(argv)
     if args.names:
-        if not (MUTANTS / "env.py").is_file():
+        if not all(source_file(m).is_file() for m in TARGETS):
             generate()
         codes = results()
         names = [n for n in sample(targets(args.names), args.sample) if codes.get(n) is None]
         print(" ".join(sorted(names)) if names else "--help")  # --help: nothing left to run
         return 0
-    out = report(args.seconds)
+    out = report(args.seconds, args.note)
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(f"mutation score {100 * out['score']:.1f} % ({out['killed']} killed of {out['checked']} checked, "
