@@ -106,8 +106,9 @@ def test_every_block_of_the_page_runs(page):
         env = {**os.environ, "DRONEGATES_JAX_CACHE": str(CACHE), "PYTHONPATH": str(ROOT), "PATH": path}
         left_out = []
         for i, (lang, body) in enumerate(todo):
-            if missing(body):
-                left_out.append(f"block {i + 1} (needs the {', '.join(missing(body))} extra)")
+            needs = missing(body)
+            if needs:
+                left_out.append(f"block {i + 1} (needs the {', '.join(needs)} extra)")
                 continue
             cmd = ["bash", "-euo", "pipefail", "-c", on_budget(body)] if lang == "bash" else [sys.executable, "-c", body]
             res = subprocess.run(cmd, cwd=work, env=env, capture_output=True, text=True, timeout=900)
