@@ -9,6 +9,7 @@ import pytest
 
 import dronegates_jax as dg
 from dronegates_jax.env import core as env_lib
+from dronegates_jax.env.crossing import crossing_prediction
 from dronegates_jax.env import gates as gates_lib
 from dronegates_jax.filters import imm
 from dronegates_jax.env.geometry import is_inside_boundaries
@@ -218,7 +219,7 @@ def test_oracle_prediction_is_exact():
     k = int(info["horizon"])
     truth = oracles.gate_after(oracles.gate_dict(jax.device_get(s.gates), 0), k, p)
     g = s.gates.replace(pos=s.gates.pos.at[0].set(jnp.asarray(truth, jnp.float32)))
-    np.testing.assert_allclose(g.pos[0], env_lib._crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
+    np.testing.assert_allclose(g.pos[0], crossing_prediction(s, env_lib._as_jax(p))[1], atol=1e-5)
     # ...and the observation carries it: the predicted centre's slots are that position
     obs = observation_after(s, p)
     box_yz = np.asarray(p.box_size)[1:]
@@ -230,7 +231,7 @@ def test_oracle_prediction_is_exact():
 
 def observation_after(state, params):
     pj = env_lib._as_jax(params)
-    pred, _, k = env_lib._crossing_prediction(state, pj)
+    pred, _, k = crossing_prediction(state, pj)
     return env_lib.observation(state, pj, pred, k)
 
 
@@ -238,7 +239,7 @@ def observation_after(state, params):
 
 
 def crossing(state, params):
-    pred, truth, k = env_lib._crossing_prediction(state, env_lib._as_jax(params))
+    pred, truth, k = crossing_prediction(state, env_lib._as_jax(params))
     return np.asarray(pred), np.asarray(truth), float(k)
 
 
@@ -576,7 +577,7 @@ def odd_course(**kw):
 
 def observe(s, p):
     pj = env_lib._as_jax(p)
-    pred, _, k = env_lib._crossing_prediction(s, pj)
+    pred, _, k = crossing_prediction(s, pj)
     return np.asarray(env_lib.observation(s, pj, pred, k), np.float64)
 
 
@@ -681,7 +682,7 @@ def test_paper_horizon_predictions_come_from_the_filter_of_the_mode():
         for t in range(6):
             _, s, *_ = jit_step(jax.random.PRNGKey(t), s, jnp.array([0.8, 0.2, -0.1]), p)
         jp = env_lib._as_jax(p)
-        pred, _, k = env_lib._crossing_prediction(s, jp)
+        pred, _, k = crossing_prediction(s, jp)
         assert float(k) == float(env_lib.paper_horizon(s, jp)) > 0
         # the expected centre from the references (tests/oracles.py): the NumPy IMM
         # look-ahead, folded by bouncing wall by wall (not gates.fold / imm.predict)

@@ -36,7 +36,6 @@ from dronegates_jax.env.types import EnvState
 from dronegates_jax.filters import imm
 from dronegates_jax.params import EnvParams
 
-_crossing_prediction = crossing_prediction  # the name tests/ and benchmarks/ reach it by
 _TINY = 1e-6  # m: the floor under the true centre's distance pred_error_rel divides by
 
 
