@@ -1,6 +1,7 @@
 """The rewritten env step against the frozen one it replaced (tests/reference_1e9cd85):
 observations, rewards, outcomes, the crossing time and the next state,
-bitwise, on states the reference itself collected.
+bitwise, on states the reference itself collected; the observation's
+predicted centre within the round-off of a 6-term dot product.
 
 Each case rolls a batch of episodes forward with the reference (forward-biased
 random actions, every gate pattern drawn, the given gate speed, sensor noise
@@ -13,7 +14,12 @@ the end and draws a manoeuvre's segments ahead; where the compiled
 reference rounds a manoeuvre's switch or a circle's sin differently (at the
 switches checked, a NumPy float32 replay of ``step_one``'s formula agrees
 with the rewrite), the two drift apart by float32 round-off, so that error
-is compared within 1e-5 m."""
+is compared within 1e-5 m. The predicted centre is read row by row
+(``crossing.path_rows``: one dot product per row) where the reference took
+rows of one matrix product, which sums in another order: the slots that
+carry it (PREDICTED_GATE, the y, z of CROSSING_OFFSET, LATERAL_SHORTFALL)
+are compared within 1e-6 of the sum of the dot product's terms' sizes
+(the filter's state itself, bitwise), the crossing time still bitwise."""
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +28,9 @@ import pytest
 
 import dronegates_jax as dg
 from conftest import XLA_DEFAULTS
+from dronegates_jax.constants import CROSSING_OFFSET, LATERAL_SHORTFALL, OBS_SIZE, PREDICTED_GATE
+from dronegates_jax.env import crossing
+from dronegates_jax.filters import imm
 from reference_1e9cd85 import env as ref_env
 
 N, T = 128, 48
@@ -38,7 +47,7 @@ def _rollouts(params, n=N, t=T, seed=0):
         keys = jax.random.split(key, n)
         obs_r, s = jax.vmap(ref_env.reset, in_axes=(0, None))(keys, params)
         obs_n, s_n = jax.vmap(dg.reset, in_axes=(0, None))(keys, params)
-        first = (obs_r, obs_n, jax.tree.leaves(s), jax.tree.leaves(s_n))
+        first = (obs_r, obs_n, jax.tree.leaves(s), jax.tree.leaves(s_n), jax.vmap(lambda s: _dot_size(s, params))(s_n))
 
         def body(s, k):
             ka, ks = jax.random.split(k)
@@ -49,7 +58,7 @@ def _rollouts(params, n=N, t=T, seed=0):
             return out_r[1], (out_r, out_n)
 
         _, (out_r, out_n) = jax.lax.scan(body, s, jax.random.split(key, t))
-        return first, out_r, out_n
+        return first, out_r, out_n, jax.vmap(jax.vmap(lambda s: _dot_size(as_new(s), params)))(out_n[1])
 
     # At XLA's defaults, as training and the benchmarks compile the step: the
     # suite's faster level-1 backend contracts products into FMAs where the
@@ -57,6 +66,32 @@ def _rollouts(params, n=N, t=T, seed=0):
     # code may round it differently there (a few ulps in the filter's state).
     key = jax.random.PRNGKey(seed)
     return jax.jit(run).lower(key, params).compile(XLA_DEFAULTS)(key, params)
+
+
+def _dot_size(state, params) -> jax.Array:
+    """Largest sum of |terms| (m) of the dot products a predicted centre may be
+    read from (any row of the path), or 0 where the mode has no filter path."""
+    if params.obs_mode not in ("imm", "cv") or params.horizon_mode != "intercept":
+        return jnp.zeros(())
+    table = imm.prediction_table(crossing.filter_config(params), crossing.HORIZON_GRID)
+    return jnp.max(jnp.abs(table) @ jnp.abs(imm.weighted_means(state.filt)))
+
+
+PRED_SLOTS = np.zeros(OBS_SIZE, bool)
+PRED_SLOTS[PREDICTED_GATE] = PRED_SLOTS[CROSSING_OFFSET.start + 1:CROSSING_OFFSET.stop] = True
+PRED_SLOTS[LATERAL_SHORTFALL] = True
+
+
+def _same_obs(a, b, size, params, what):
+    """Observations: bitwise but for the slots carrying the predicted centre,
+    those within 1e-6 x ``size`` m (the dot product's terms), in the slots' units
+    (2 m / box; the shortfall is 1-Lipschitz in the centre, / box y)."""
+    a, b = np.asarray(a), np.asarray(b)
+    _same(a[..., ~PRED_SLOTS], b[..., ~PRED_SLOTS], what)
+    scale = 2.0 / float(np.min(np.asarray(params.box_size)[1:])) * 1.5  # the shortfall's norm mixes y and z
+    tol = 1e-6 * np.asarray(size)[..., None] * scale + 1e-7
+    err = np.abs(a[..., PRED_SLOTS] - b[..., PRED_SLOTS])
+    assert (err <= tol).all(), f"{what}: predicted-centre slots off by up to {err.max():.3g} (bound {tol.max():.3g})"
 
 
 def _same(a, b, what):
@@ -82,11 +117,11 @@ CASES = [  # (scenario, obs mode, gate speed multiplier, extra changes)
 @pytest.mark.parametrize("scenario,mode,gate_mult,changes", CASES)
 def test_the_step_equals_the_reference(scenario, mode, gate_mult, changes):
     params = dg.SCENARIOS[scenario].replace(obs_mode=mode, gate_speed_mult=gate_mult, **changes)
-    first, (obs_r, s_r, r_r, d_r, i_r), (obs_n, s_n, r_n, d_n, i_n) = _rollouts(params)
-    _same(first[0], first[1], "reset obs")
+    first, (obs_r, s_r, r_r, d_r, i_r), (obs_n, s_n, r_n, d_n, i_n), size = _rollouts(params)
+    _same_obs(first[0], first[1], first[4], params, "reset obs")
     for a, b in zip(first[2], first[3]):
         _same(a, b, "reset state")
-    _same(obs_r, obs_n, "obs")
+    _same_obs(obs_r, obs_n, size, params, "obs")
     _same(r_r, r_n, "reward")
     _same(d_r, d_n, "done")
     for name in i_r:

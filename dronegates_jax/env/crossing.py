@@ -109,10 +109,19 @@ def predicted_path(state: EnvState, params: EnvParams) -> jax.Array:
     return fold(imm.predict_path(state.filt, HORIZON_GRID, cfg), lo, hi)
 
 
-SEARCH_ROWS = 48
-"""Rows of the predicted path ``search_window``'s search evaluates at once: the
-window of the default course (lateral reach 4.5 m / 0.1 m a step, + 2) fits
-in one such chunk; a wider one (a slower drone) takes more."""
+SEARCH_ROWS = 16
+"""Rows of the predicted path the exhaustive search of ``bisected_intercept``
+(where the path is not certified monotone) evaluates at once: the window of
+the default course (lateral reach 4.5 m / 0.1 m a step, + 2 rows) takes three
+such chunks, a wider one (a slower drone) more."""
+
+BISECTION_STEPS = 7
+"""Halvings of ``bisected_intercept``: 2^7 = HORIZON_GRID rows, the widest window."""
+
+MONOTONE_MARGIN = 0.05
+"""Drone steps: ``bisected_intercept`` certifies a path only where it moves at
+most 1 - this much of a drone step per step on each axis; the slack covers
+float32 round-off in the path, the fold and the excess (~1e-5 steps)."""
 
 
 def search_window(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
@@ -138,43 +147,85 @@ def search_window(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Ar
     return first.astype(jnp.int32), last.astype(jnp.int32)
 
 
-def windowed_intercept(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
-    """``intercept(predicted_path(state))`` and that path's row at it, (k
-    (steps), centre (2,) m), searching only the rows of ``search_window``
-    (SEARCH_ROWS at a time) and folding only those: one argmin over the key
-    k - K where reachable (the earliest wins), the excess where not (the
-    least wins), ties to the earlier k as argmin's are. The unfolded path is
-    still the one matrix product (K, 3M) @ (3M, 2) of ``imm.predict_path``:
-    its rows are then bitwise the reference's (a row's own dot product sums
-    in another order)."""
+def path_rows(table: jax.Array, weighted: jax.Array, ks: jax.Array, lo: jax.Array, hi: jax.Array) -> jax.Array:
+    """The filter's predicted centres (..., 2) m at steps ``ks`` (int32, ...)
+    ahead, folded into [lo, hi]: rows ``ks`` of ``imm.predict_path``, each its
+    own dot product of ``table`` (K, 3M) (``imm.prediction_table``) row with
+    ``weighted`` (3M, 2) (``imm.weighted_means``), summed in one fixed order so
+    that a row is the same number whichever search asks for it."""
+    h = table[ks]  # (..., 3M)
+    raw = h[..., 0, None] * weighted[0]
+    for c in range(1, weighted.shape[0]):
+        raw = raw + h[..., c, None] * weighted[c]
+    return fold(raw, lo, hi)
+
+
+def _excess_key(ks: jax.Array, centres: jax.Array, last: jax.Array, state: EnvState, params: EnvParams) -> jax.Array:
+    """``intercept``'s choice as one number to minimise: k - K where reachable
+    (the earliest wins), the excess where not (the least wins), inf past ``last``."""
+    kf = ks.astype(jnp.float32)
+    excess = reach_excess(kf, centres, state, params)
+    return jnp.where(ks > last, jnp.inf, jnp.where(excess <= 0.0, kf - HORIZON_GRID, excess))
+
+
+def monotone(table: jax.Array, weighted: jax.Array, last: jax.Array, params: EnvParams) -> jax.Array:
+    """Whether the predicted path provably moves at most 1 - MONOTONE_MARGIN
+    drone steps per step on each axis over rows 0..``last``: then
+    ``reach_excess`` falls with k (need(k + 1) <= need(k) + 1, the fold being
+    1-Lipschitz), which is what ``bisected_intercept`` relies on. Bound:
+    |row k+1 - row k| <= sum_c max_(j < last) |table[j + 1, c] - table[j, c]| |weighted[c]|."""
+    steps = jnp.abs(jnp.diff(table, axis=0))  # (K - 1, 3M)
+    reach = jnp.concatenate([jnp.zeros_like(steps[:1]), jax.lax.cummax(steps, axis=0)])  # (K, 3M): max over j < k
+    bound = jnp.sum(reach[last][:, None] * jnp.abs(weighted), axis=0)  # (2,) m a step
+    return jnp.all(bound <= (1.0 - MONOTONE_MARGIN) * full_step(params)[1:])
+
+
+def bisected_intercept(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array]:
+    """``intercept(predicted_path(state))`` and the path's row there, (k
+    (steps), centre (2,) m), evaluating only the rows it needs.
+
+    In the window [first, last] of ``search_window`` the answer is the first k
+    whose excess is <= max(excess(last), 0) wherever the excess does not rise
+    with k (``monotone``): the earliest reachable k if ``last`` is reachable,
+    else the first of the least-missed. That first k is found by halving the
+    window (BISECTION_STEPS rows, plus ``last`` and the answer's). Where the
+    path is not certified monotone (a fast gate, a wild first estimate), the
+    window's rows are all searched, SEARCH_ROWS at a time, for the least key
+    of ``_excess_key``; under ``vmap`` that search runs only for a batch that
+    holds such an env. Both searches read the rows through ``path_rows``."""
     cfg = filter_config(params)
     lo, hi = gates_lib.bounds(params)
-    raw = imm.predict_path(state.filt, HORIZON_GRID, cfg)  # (K, 2), unfolded
+    table = imm.prediction_table(cfg, HORIZON_GRID, state.filt.means.dtype)
+    weighted = imm.weighted_means(state.filt)
     first, last = search_window(state, params)
+
+    def excess(k):
+        return reach_excess(k.astype(jnp.float32), path_rows(table, weighted, k, lo, hi), state, params)
+
+    threshold = jnp.maximum(excess(last), 0.0)
+    a, b = first, last  # the answer lies in [a, b]; b satisfies the test
+    for _ in range(BISECTION_STEPS):
+        mid = (a + b) // 2
+        ok = excess(mid) <= threshold
+        a, b = jnp.where(ok, a, mid + 1), jnp.where(ok, mid, b)
+    certified = monotone(table, weighted, last, params)
     rows = jnp.arange(SEARCH_ROWS, dtype=jnp.int32)
 
-    def chunk(start):
-        ks = start + rows
-        centres = fold(raw[jnp.minimum(ks, HORIZON_GRID - 1)], lo, hi)  # (R, 2)
-        kf = ks.astype(jnp.float32)
-        excess = reach_excess(kf, centres, state, params)
-        key = jnp.where(ks > last, jnp.inf, jnp.where(excess <= 0.0, kf - HORIZON_GRID, excess))
-        i = jnp.argmin(key)
-        return key[i], kf[i], centres[i]
-
     def more(c):
-        return c[0] <= last
+        return ~c[0] & (c[1] <= last)
 
     def body(c):
-        start, best = c[0], c[1:]
-        new = chunk(start)
-        better = new[0] < best[0]  # strictly: an earlier chunk keeps a tie
-        return (start + SEARCH_ROWS, *(jnp.where(better, n, b) for n, b in zip(new, best)))
+        _, start, best_key, best_k = c
+        ks = start + rows
+        key = _excess_key(ks, path_rows(table, weighted, jnp.minimum(ks, HORIZON_GRID - 1), lo, hi), last, state,
+                          params)
+        i = jnp.argmin(key)
+        better = key[i] < best_key  # strictly: an earlier chunk keeps a tie
+        return (c[0], start + SEARCH_ROWS, jnp.where(better, key[i], best_key), jnp.where(better, ks[i], best_k))
 
-    # The first chunk outside the loop: where every window fits in it (the
-    # default course), the loop's body never runs.
-    c = jax.lax.while_loop(more, body, (first + SEARCH_ROWS, *chunk(first)))
-    return c[2], c[3]
+    init = (certified, first, jnp.full((), jnp.inf, jnp.float32), b)
+    k = jax.lax.while_loop(more, body, init)[3]
+    return k.astype(jnp.float32), path_rows(table, weighted, k, lo, hi)
 
 
 def crossing_prediction(state: EnvState, params: EnvParams) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -202,7 +253,7 @@ def crossing_prediction(state: EnvState, params: EnvParams) -> tuple[jax.Array, 
             pred = state.meas
             k = intercept_at_rest(pred, state, params)
         else:
-            k, pred = windowed_intercept(state, params)
+            k, pred = bisected_intercept(state, params)
         truth = gates_lib.rollout_position(active, k, params)
     done_all = state.gates_passed >= params.num_gates
     pred = jnp.where(done_all, state.pos[1:], pred)

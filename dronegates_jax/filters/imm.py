@@ -144,12 +144,16 @@ def step(state: IMMState, z: jax.Array, cfg: IMMConfig, has_measurement: jax.Arr
     bounds = None if cfg.bounds is None else tuple(jnp.asarray(b, dtype) for b in cfg.bounds)
     means, covs, ll = [], [], []
     for i, kind in enumerate(cfg.models):
-        m_pred, P_pred = kalman.predict(means0[i], covs0[i], f3(kind, cfg.rate(i), dt), Q[i])
+        F3 = f3(kind, cfg.rate(i), dt)
+        d = DIM_Z * kalman.leading(F3)  # 4 for cv: its acceleration block stays zero
+        F3 = [row[:d // DIM_Z] for row in F3[:d // DIM_Z]]
+        m_pred, P_pred = kalman.predict(means0[i][:d], covs0[i][:d, :d], F3, Q[i][:d, :d])
         if bounds is not None:
             m_pred, P_pred = kalman.reflect(m_pred, P_pred, *bounds)
         m_post, P_post, lik = kalman.condition_on(m_pred, P_pred, R, z)
-        means.append(jnp.where(has, m_post, m_pred))
-        covs.append(jnp.where(has, P_post, P_pred))
+        pad = DIM_X - d
+        means.append(jnp.pad(jnp.where(has, m_post, m_pred), (0, pad)))
+        covs.append(jnp.pad(jnp.where(has, P_post, P_pred), ((0, pad), (0, pad))))
         ll.append(lik)
     log_mu = log_cbar + jnp.stack(ll)
     log_mu = log_mu - jax.nn.logsumexp(log_mu)

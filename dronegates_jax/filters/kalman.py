@@ -29,9 +29,10 @@ def symmetrize(P: jax.Array) -> jax.Array:
 
 
 def apply_F(X: jax.Array, F3: list[list], axis: int) -> jax.Array:
-    """F X along ``axis`` (of size 6) without forming F: F = F3 kron I2 acts on
-    the (position, velocity, acceleration) blocks of two entries each."""
-    blocks = [jax.lax.slice_in_dim(X, 2 * i, 2 * i + 2, axis=axis) for i in range(3)]
+    """F X along ``axis`` (of size 2 len(F3[0])) without forming F: F = F3 kron
+    I2 acts on the (position, velocity[, acceleration]) blocks of two entries
+    each (F3 may be a leading square block of a model's, see ``leading``)."""
+    blocks = [jax.lax.slice_in_dim(X, 2 * i, 2 * i + 2, axis=axis) for i in range(len(F3[0]))]
     parts = []
     for row in F3:
         terms = [b if isinstance(f, float) and f == 1.0 else f * b
@@ -55,9 +56,20 @@ def reflect(m: jax.Array, P: jax.Array, lo: jax.Array, hi: jax.Array):
     above, below = pos > hi, pos < lo
     flip = jnp.where(above | below, -1.0, 1.0).astype(m.dtype)  # (2,)
     pos = jnp.where(above, 2.0 * hi - pos, jnp.where(below, 2.0 * lo - pos, pos))
-    sign = jnp.tile(flip, 3)  # (6,): [y, z] of each block
+    sign = jnp.tile(flip, m.shape[-1] // DIM_Z)  # (6,) or (4,): [y, z] of each block
     m = jnp.concatenate([pos, m[DIM_Z:] * sign[DIM_Z:]])
     return m, P * sign[:, None] * sign[None, :]
+
+
+def leading(F3: list[list]) -> int:
+    """Blocks of a model's state that F3 keeps (2 or 3): a model whose last
+    row and column of F3 are structural zeros (cv forgets the acceleration)
+    leaves that block's mean and covariance exactly zero after its predict,
+    so its predict and update can run on the leading blocks alone and the
+    zeros be put back (the same numbers: the dropped terms are products with
+    those zeros)."""
+    zero = lambda f: isinstance(f, float) and f == 0.0  # noqa: E731
+    return 2 if all(zero(f) for f in F3[2]) and all(zero(row[2]) for row in F3) else 3
 
 
 def cholesky2(S: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
