@@ -33,19 +33,21 @@ PAPER = dict(
 # failure (-100, terminal; the elapsed-time fraction is in the observation),
 # potential-based lateral shaping (c = 2 per m, its gamma the discount's, so
 # it leaves the optimal policy as it was), Brax's running observation
-# normalisation, 8 minibatches of num_envs/8 envs x 5 steps, 5 passes, a
+# normalisation, 8 minibatches of num_envs/8 envs x 10 steps, 5 passes, a
 # discount of 0.995 (an episode is ~65 steps: the gates' reward and the
 # failure penalties reach its first steps), 32x32 tanh networks (as good as
-# 64x64 here at a third of the update's cost) and the learning rate falling
-# linearly from 2e-3 to 0 over the run. A curriculum over the course is
-# available (curriculum.py) and off. See README, "Training recipe".
+# 64x64 here at a third of the update's cost), the learning rate falling
+# linearly from 2e-3 to 0 over the run, and a curriculum over the course:
+# the rings' radius widened to 0.8 m at the start and narrowed linearly to
+# the course's own over the first 30 % of the steps (curriculum.py; the
+# evaluation is always on the course itself). See docs/training.md.
 FAST = dict(
     learning_rate=2e-3, discounting=0.995, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
     normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
-    unroll_length=5, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
+    unroll_length=10, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
     learning_rate_schedule="linear",
     hidden=(32, 32), activation="tanh", distribution="tanh_normal", init="lecun", forward_bias=0.0, aim_gain=0.0,
-    curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
+    curriculum_field="gate_radius", curriculum_start=0.8, curriculum_fraction=0.3,
     env=dict(penalty_timeout=-100.0, shaping_lateral=2.0, shaping_gamma=0.995),
 )
 # Opt-in: a residual policy around hand-written steering, named as such. The
@@ -54,7 +56,8 @@ FAST = dict(
 # x mean starts at the observation's pace) (aim_gain, networks.py); otherwise
 # the settings that reached the highest success in 300k steps with that prior.
 RESIDUAL = dict(
-    FAST, learning_rate=1e-3, discounting=0.99, hidden=(64, 64), aim_gain=20.0,
+    FAST, learning_rate=1e-3, discounting=0.99, hidden=(64, 64), aim_gain=20.0, unroll_length=5,
+    curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
     env=dict(FAST["env"], shaping_gamma=0.99),
 )
 PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
