@@ -203,11 +203,16 @@ def bisected_intercept(state: EnvState, params: EnvParams) -> tuple[jax.Array, j
         return reach_excess(k.astype(jnp.float32), path_rows(table, weighted, k, lo, hi), state, params)
 
     threshold = jnp.maximum(excess(last), 0.0)
-    a, b = first, last  # the answer lies in [a, b]; b satisfies the test
-    for _ in range(BISECTION_STEPS):
+
+    def halve(_, ab):  # the answer lies in [a, b]; b satisfies the test
+        a, b = ab
         mid = (a + b) // 2
         ok = excess(mid) <= threshold
-        a, b = jnp.where(ok, a, mid + 1), jnp.where(ok, mid, b)
+        return jnp.where(ok, a, mid + 1), jnp.where(ok, mid, b)
+
+    # A loop, not unrolled: the step compiles faster (XLA's cost analysis
+    # counts its body once though it runs BISECTION_STEPS times).
+    _, b = jax.lax.fori_loop(0, BISECTION_STEPS, halve, (first, last))
     certified = monotone(table, weighted, last, params)
     rows = jnp.arange(SEARCH_ROWS, dtype=jnp.int32)
 
