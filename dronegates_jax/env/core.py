@@ -28,7 +28,7 @@ from dronegates_jax.env import reward as reward_lib
 from dronegates_jax.env import sensing, termination, trajectory
 from dronegates_jax.env.crossing import (  # noqa: F401  (the crossing search, re-exported)
     SEARCH_ROWS, crossing_prediction, intercept, intercept_at_rest, oracle_intercept, paper_horizon,
-    bisected_intercept, monotone, path_rows, predicted_path, reach_excess, search_window)
+    bisected_intercept, predicted_path, reach_excess, search_window)
 from dronegates_jax.env.observation import PACE_EARLY, lateral_shortfall, observation  # noqa: F401
 from dronegates_jax.env.sensing import filter_config  # noqa: F401  (re-exported)
 from dronegates_jax.env.target import full_step  # noqa: F401  (re-exported)

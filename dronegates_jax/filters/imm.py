@@ -144,9 +144,8 @@ def step(state: IMMState, z: jax.Array, cfg: IMMConfig, has_measurement: jax.Arr
     bounds = None if cfg.bounds is None else tuple(jnp.asarray(b, dtype) for b in cfg.bounds)
     means, covs, ll = [], [], []
     for i, kind in enumerate(cfg.models):
-        F3 = f3(kind, cfg.rate(i), dt)
-        d = DIM_Z * kalman.leading(F3)  # 4 for cv: its acceleration block stays zero
-        F3 = [row[:d // DIM_Z] for row in F3[:d // DIM_Z]]
+        F3 = kalman.leading_block(f3(kind, cfg.rate(i), dt))
+        d = DIM_Z * len(F3)  # 4 for cv: its acceleration block stays zero
         m_pred, P_pred = kalman.predict(means0[i][:d], covs0[i][:d, :d], F3, Q[i][:d, :d])
         if bounds is not None:
             m_pred, P_pred = kalman.reflect(m_pred, P_pred, *bounds)

@@ -31,7 +31,7 @@ def symmetrize(P: jax.Array) -> jax.Array:
 def apply_F(X: jax.Array, F3: list[list], axis: int) -> jax.Array:
     """F X along ``axis`` (of size 2 len(F3[0])) without forming F: F = F3 kron
     I2 acts on the (position, velocity[, acceleration]) blocks of two entries
-    each (F3 may be a leading square block of a model's, see ``leading``)."""
+    each (F3 may be a leading square block of a model's, see ``leading_block``)."""
     blocks = [jax.lax.slice_in_dim(X, 2 * i, 2 * i + 2, axis=axis) for i in range(len(F3[0]))]
     parts = []
     for row in F3:
@@ -61,15 +61,17 @@ def reflect(m: jax.Array, P: jax.Array, lo: jax.Array, hi: jax.Array):
     return m, P * sign[:, None] * sign[None, :]
 
 
-def leading(F3: list[list]) -> int:
-    """Blocks of a model's state that F3 keeps (2 or 3): a model whose last
-    row and column of F3 are structural zeros (cv forgets the acceleration)
-    leaves that block's mean and covariance exactly zero after its predict,
-    so its predict and update can run on the leading blocks alone and the
-    zeros be put back (the same numbers: the dropped terms are products with
-    those zeros)."""
+def leading_block(F3: list[list]) -> list[list]:
+    """The leading square block of F3 a model's predict and update need: all
+    of it, or its first two rows and columns where the last row and column
+    are structural zeros (cv forgets the acceleration). That block's mean and
+    covariance are then exactly zero after the predict, so the filter can run
+    on the others alone and put the zeros back (the same numbers: the dropped
+    terms are products with those zeros)."""
     zero = lambda f: isinstance(f, float) and f == 0.0  # noqa: E731
-    return 2 if all(zero(f) for f in F3[2]) and all(zero(row[2]) for row in F3) else 3
+    if all(zero(f) for f in F3[2]) and all(zero(row[2]) for row in F3):
+        return [row[:2] for row in F3[:2]]
+    return F3
 
 
 def cholesky2(S: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
