@@ -14,7 +14,8 @@ the end and draws a manoeuvre's segments ahead; where the compiled
 reference rounds a manoeuvre's switch or a circle's sin differently (at the
 switches checked, a NumPy float32 replay of ``step_one``'s formula agrees
 with the rewrite), the two drift apart by float32 round-off, so that error
-is compared within 1e-5 m. The predicted centre is read row by row
+is compared within one float32 spacing of the box's size per step of the
+crossing time (the drift grows with the steps rolled forward). The predicted centre is read row by row
 (``crossing.path_rows``: one dot product per row) where the reference took
 rows of one matrix product, which sums in another order: the slots that
 carry it (PREDICTED_GATE, the y, z of CROSSING_OFFSET, LATERAL_SHORTFALL)
@@ -33,7 +34,7 @@ from dronegates_jax.env import crossing
 from dronegates_jax.filters import imm
 from reference_1e9cd85 import env as ref_env
 
-N, T = 128, 48
+N, T = 192, 48  # 576 gates a step: more than masked.MIN_CHUNK, so the gates' masked library calls run chunked
 
 
 def _rollouts(params, n=N, t=T, seed=0):
@@ -126,7 +127,8 @@ def test_the_step_equals_the_reference(scenario, mode, gate_mult, changes):
     _same(d_r, d_n, "done")
     for name in i_r:
         if name in ("pred_error", "pred_error_rel"):
-            np.testing.assert_allclose(np.asarray(i_n[name]), np.asarray(i_r[name]), rtol=0, atol=1e-5, err_msg=name)
+            drift = float(crossing.HORIZON_GRID * np.spacing(np.max(np.asarray(params.box_size, np.float32))))
+            np.testing.assert_allclose(np.asarray(i_n[name]), np.asarray(i_r[name]), rtol=0, atol=drift, err_msg=name)
         else:
             _same(i_r[name], i_n[name], f"info[{name}]")
     for a, b in zip(jax.tree.leaves(s_r), jax.tree.leaves(s_n)):

@@ -28,6 +28,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dronegates_jax.env.fold import fold, remainder  # noqa: F401  (gates.fold / gates.remainder, re-exported)
+from dronegates_jax.env.masked import masked_map
 from dronegates_jax.params import PATTERNS, EnvParams
 
 STATIC, BOUNCE, SINUSOID, CIRCLE, MANOEUVRE = range(len(PATTERNS))
@@ -143,10 +144,13 @@ def _switch(gate: GateState, params: EnvParams) -> GateState:
     """Starts a new manoeuvre segment where the timer has run out: a target
     velocity in the unit disc, reached by constant acceleration over a random
     number of steps, so speed never exceeds s."""
-    n, target = _draws(gate.seed, gate.count, params)
     due = (gate.pattern == MANOEUVRE) & (gate.timer <= 0)
+    # Drawn only where due (~2 % of gates a step): the draw's sqrt, sin, cos
+    # are library calls, paid per element evaluated.
+    accel, n = masked_map(_segment_start, due, gate.seed, gate.count, params.manoeuvre_interval[0],
+                          params.manoeuvre_interval[1], gate.unit, params.dt)
     return gate.replace(
-        accel=jnp.where(due, (target - gate.unit) / (n * params.dt), gate.accel),
+        accel=jnp.where(due, accel, gate.accel),
         timer=jnp.where(due, n.astype(jnp.int32), gate.timer),
         count=gate.count + due.astype(jnp.uint32),
     )
@@ -173,9 +177,12 @@ def step_one(gate: GateState, params: EnvParams) -> GateState:
     # sinusoid / circle: advance the phase so the peak speed is s.
     size = jnp.maximum(gate.size, 1e-6)
     phase = gate.phase + jnp.where(gate.pattern == CIRCLE, gate.spin, 1.0) * s * dt / size
-    sin_pos = gate.anchor + gate.size * jnp.sin(phase) * gate.unit
-    circ_pos = gate.anchor + gate.size * _angle_vector(phase)
     p = gate.pattern
+    # sin and cos of the phase (library calls) only for the patterns that read them.
+    sin_phase = masked_map(jnp.sin, (p == SINUSOID) | (p == CIRCLE), phase)
+    cos_phase = masked_map(jnp.cos, p == CIRCLE, phase)
+    sin_pos = gate.anchor + gate.size * sin_phase * gate.unit
+    circ_pos = gate.anchor + gate.size * jnp.stack([cos_phase, sin_phase])
     pos = jnp.select([p == STATIC, (p == BOUNCE) | (p == MANOEUVRE), p == SINUSOID],
                      [gate.pos, lin_pos, sin_pos], circ_pos)
     pos = jnp.clip(pos, lo, hi)  # float round-off only; every pattern stays inside
@@ -197,8 +204,22 @@ def step(gates: GateState, params: EnvParams) -> GateState:
 def _draws(seed: jax.Array, count: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array]:
     """The segment ``_switch`` starts at switch number ``count``: its length n
     (steps, float) and its target velocity (2,) in units of s."""
+    return _segment(seed, count, params.manoeuvre_interval[0], params.manoeuvre_interval[1])
+
+
+def _segment_start(seed: jax.Array, count: jax.Array, n_lo: jax.Array, n_hi: jax.Array, unit: jax.Array,
+                   dt: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The acceleration (2,) (units of s per second) that takes the velocity
+    ``unit`` (2,) to switch ``count``'s target over its length n, and n (steps).
+    The division is inside the masked function, with the draw it divides:
+    XLA rounds it differently where its operands come from another loop."""
+    n, target = _segment(seed, count, n_lo, n_hi)
+    return (target - unit) / (n * dt), n
+
+
+def _segment(seed: jax.Array, count: jax.Array, n_lo: jax.Array, n_hi: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``_draws`` with the manoeuvre interval [n_lo, n_hi] (steps) as arguments."""
     u = _hash_uniforms(seed, count, 3)
-    n_lo, n_hi = params.manoeuvre_interval[0], params.manoeuvre_interval[1]
     n = jnp.clip(jnp.floor(n_lo + u[0] * (n_hi - n_lo + 1.0)), n_lo, n_hi)
     return n, _in_disc(u[1], u[2])
 
