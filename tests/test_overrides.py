@@ -139,3 +139,22 @@ def test_help_lists_the_scenarios_and_keys():
     assert "meas_dropout=0" in text and "learning_rate=0.001" in text and "hidden=64,64" in text
     assert "learning_rate" not in help_text(trains=False)
     assert overrides.preset_settings("paper")["rollout_transitions"] == 2048
+
+
+def test_the_budget_is_the_scenarios_unless_asked():
+    """No --timesteps: the scenario's default budget (intercept's own, the rest
+    DEFAULT_TIMESTEPS); asked for, that number, on any scenario."""
+    from dronegates_jax.cli.train import parse
+    from dronegates_jax.cli.train_steps import build_config
+    from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, SCENARIO_TIMESTEPS
+    from dronegates_jax.runtime.launch import Processes
+
+    assert SCENARIO_TIMESTEPS["intercept"] != DEFAULT_TIMESTEPS
+    procs = Processes()
+    for argv, want in [([], DEFAULT_TIMESTEPS), (["--scenario", "intercept"], SCENARIO_TIMESTEPS["intercept"]),
+                       (["--scenario", "intercept", "--timesteps", "5000"], 5000), (["--timesteps", "7000"], 7000)]:
+        args = parse(argv)
+        config, resume = build_config(args, procs, None, None)
+        assert resume is None and config.timesteps == want, (argv, config.timesteps)
+    assert TrainConfig(scenario="intercept").timesteps == SCENARIO_TIMESTEPS["intercept"]
+    assert TrainConfig().timesteps == DEFAULT_TIMESTEPS

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 from dronegates_jax.cli.common import add_course_flags, fail, prepare_jax_env, run_command, unwritable
-from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS
+from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS, SCENARIO_TIMESTEPS
 from dronegates_jax.constants import OBS_MODES
 from dronegates_jax.runtime import distributed
 from dronegates_jax.runtime.files import read_json
@@ -32,7 +32,8 @@ def parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                                  add_help=False)
     ap.add_argument("--num-envs", type=int, default=1024, help="parallel environments (default 1024)")
-    ap.add_argument("--timesteps", type=int, default=None, help=f"environment steps (default {DEFAULT_TIMESTEPS})")
+    ap.add_argument("--timesteps", type=int, default=None, help=f"environment steps (default {DEFAULT_TIMESTEPS:,}; "
+                    + ", ".join(f"{n:,} for --scenario {s}" for s, n in SCENARIO_TIMESTEPS.items()) + ")")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--obs-mode", default="imm", help="imm (default), cv, none or oracle")
     ap.add_argument("--preset", default="fast",

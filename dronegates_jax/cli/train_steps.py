@@ -18,7 +18,6 @@ from pathlib import Path
 
 from dronegates_jax.cli.common import progress_printer
 from dronegates_jax.config.overrides import format_setting
-from dronegates_jax.config.presets import DEFAULT_TIMESTEPS
 from dronegates_jax.runtime import distributed
 from dronegates_jax.training.resume import shared_resume_point
 from dronegates_jax.training.run import ConfigError, RunError, TrainConfig, train
@@ -42,7 +41,7 @@ def build_config(args, procs: distributed.Processes, out: Path, changes: dict | 
     of its plan by default); fails on every process (one line) when the run
     cannot resume as asked."""
     if not args.resume:
-        config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps or DEFAULT_TIMESTEPS, seed=args.seed,
+        config = TrainConfig(num_envs=args.num_envs, timesteps=args.timesteps, seed=args.seed,
                              obs_mode=args.obs_mode, preset=args.preset, devices=args.devices,
                              num_epochs=args.epochs, eval_episodes=args.episodes, tensorboard=args.tensorboard,
                              scenario=args.scenario or "paper", overrides=changes, processes=procs.count)

@@ -62,5 +62,15 @@ RESIDUAL = dict(
 )
 PRESETS = {"paper": PAPER, "fast": FAST, "residual": RESIDUAL}
 DEFAULT_TIMESTEPS = 800_000
-"""A run's env steps unless it asks for others (train.py --timesteps): the
-default preset's budget, which fits the time goal of benchmarks/bench_train.py."""
+"""A run's env steps unless it asks for others (train.py --timesteps) or its
+scenario has its own (SCENARIO_TIMESTEPS): the default preset's budget, which
+fits the time goal of benchmarks/bench_train.py."""
+SCENARIO_TIMESTEPS = {"intercept": 3_000_000}
+"""Default budgets of the scenarios that need more than DEFAULT_TIMESTEPS: on
+``intercept`` the gates outrun the drone's lateral reach and the network alone
+is still learning to meet them at 800k steps (docs/training.md)."""
+
+
+def default_timesteps(scenario: str) -> int:
+    """A run's env steps on ``scenario`` when it does not ask for a number."""
+    return SCENARIO_TIMESTEPS.get(scenario, DEFAULT_TIMESTEPS)

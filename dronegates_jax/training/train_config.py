@@ -10,7 +10,7 @@ import dataclasses
 from typing import Any
 
 from dronegates_jax.config.course import build_course
-from dronegates_jax.config.presets import DEFAULT_TIMESTEPS, PRESETS
+from dronegates_jax.config.presets import PRESETS, default_timesteps
 from dronegates_jax.env.scenarios import SCENARIOS
 from dronegates_jax.params import OBS_MODES, EnvParams
 from dronegates_jax.policy.networks import check_network_spec
@@ -34,7 +34,7 @@ class TrainConfig:
     episodes and snapshots. Stored in config.json as ``train``."""
 
     num_envs: int = 1024
-    timesteps: int = DEFAULT_TIMESTEPS
+    timesteps: int | None = None  # None: the scenario's default budget (presets.default_timesteps)
     seed: int = 0
     obs_mode: str = "imm"
     preset: str = "fast"
@@ -46,6 +46,10 @@ class TrainConfig:
     tensorboard: bool = False  # also write TensorBoard scalars to <run>/tensorboard/
     scenario: str = "paper"  # the course before the preset's and the overrides' env fields
     processes: int = 1  # jax.process_count() of the run (a resume needs the same)
+
+    def __post_init__(self):
+        if self.timesteps is None:
+            object.__setattr__(self, "timesteps", default_timesteps(self.scenario))
 
     def resolved(self) -> dict[str, Any]:
         """The preset's settings with the batch geometry worked out for num_envs,
