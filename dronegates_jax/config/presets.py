@@ -40,9 +40,11 @@ PAPER = dict(
 # linearly from 2e-3 to 0 over the run, and a curriculum over the course:
 # the rings' radius widened to 0.8 m at the start and narrowed linearly to
 # the course's own over the first 30 % of the steps (curriculum.py; the
-# evaluation is always on the course itself). See docs/training.md.
+# evaluation is always on the course itself), and an entropy bonus of 0.01
+# (without it some seeds settle on backing out of the start wall to wait for
+# a gate far to the side). See docs/training.md.
 FAST = dict(
-    learning_rate=2e-3, discounting=0.995, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0,
+    learning_rate=2e-3, discounting=0.995, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=1e-2,
     normalize_advantage=True, max_grad_norm=0.5, vf_loss_coefficient=0.5, num_updates_per_batch=5,
     unroll_length=10, num_minibatches=8, reward_scaling=1.0, normalize_observations=True,
     learning_rate_schedule="linear",
@@ -56,7 +58,7 @@ FAST = dict(
 # x mean starts at the observation's pace) (aim_gain, networks.py); otherwise
 # the settings that reached the highest success in 300k steps with that prior.
 RESIDUAL = dict(
-    FAST, learning_rate=1e-3, discounting=0.99, hidden=(64, 64), aim_gain=20.0, unroll_length=5,
+    FAST, learning_rate=1e-3, discounting=0.99, hidden=(64, 64), aim_gain=20.0, unroll_length=5, entropy_cost=0.0,
     curriculum_field="none", curriculum_start=0.0, curriculum_fraction=0.0,
     env=dict(FAST["env"], shaping_gamma=0.99),
 )
