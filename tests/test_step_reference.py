@@ -15,10 +15,10 @@ reference rounds a manoeuvre's switch or a circle's sin differently (at the
 switches checked, a NumPy float32 replay of ``step_one``'s formula agrees
 with the rewrite), the two drift apart by float32 round-off, so that error
 is compared within one float32 spacing of the box's size per step of the
-crossing time (the drift grows with the steps rolled forward). The predicted centre is read row by row
-(``crossing.path_rows``: one dot product per row) where the reference took
-rows of one matrix product, which sums in another order: the slots that
-carry it (PREDICTED_GATE, the y, z of CROSSING_OFFSET, LATERAL_SHORTFALL)
+crossing time (the drift grows with the steps rolled forward). The
+predicted centre is read row by row (``crossing.path_rows``: one dot
+product per row) where the reference took rows of one matrix product,
+which sums in another order: the slots that carry it (PREDICTED_GATE, the y, z of CROSSING_OFFSET, LATERAL_SHORTFALL)
 are compared within 1e-6 of the sum of the dot product's terms' sizes
 (the filter's state itself, bitwise), the crossing time still bitwise."""
 

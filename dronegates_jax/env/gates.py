@@ -201,12 +201,6 @@ def step(gates: GateState, params: EnvParams) -> GateState:
     return jax.vmap(step_one, in_axes=(0, None))(gates, params)
 
 
-def _draws(seed: jax.Array, count: jax.Array, params: EnvParams) -> tuple[jax.Array, jax.Array]:
-    """The segment ``_switch`` starts at switch number ``count``: its length n
-    (steps, float) and its target velocity (2,) in units of s."""
-    return _segment(seed, count, params.manoeuvre_interval[0], params.manoeuvre_interval[1])
-
-
 def _segment_start(seed: jax.Array, count: jax.Array, n_lo: jax.Array, n_hi: jax.Array, unit: jax.Array,
                    dt: jax.Array) -> tuple[jax.Array, jax.Array]:
     """The acceleration (2,) (units of s per second) that takes the velocity
@@ -218,7 +212,9 @@ def _segment_start(seed: jax.Array, count: jax.Array, n_lo: jax.Array, n_hi: jax
 
 
 def _segment(seed: jax.Array, count: jax.Array, n_lo: jax.Array, n_hi: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``_draws`` with the manoeuvre interval [n_lo, n_hi] (steps) as arguments."""
+    """The segment ``_switch`` starts at switch number ``count``: its length n
+    (steps, float, in the manoeuvre interval [n_lo, n_hi]) and its target
+    velocity (2,) in units of s."""
     u = _hash_uniforms(seed, count, 3)
     n = jnp.clip(jnp.floor(n_lo + u[0] * (n_hi - n_lo + 1.0)), n_lo, n_hi)
     return n, _in_disc(u[1], u[2])
@@ -269,7 +265,8 @@ def rollout_position(gate: GateState, k: jax.Array, params: EnvParams, k_max: in
 
     def chunk(c):
         count0 = c[6]
-        ns, targets = jax.vmap(_draws, in_axes=(None, 0, None))(gate.seed, count0 + js, params)  # (J,), (J, 2)
+        ns, targets = jax.vmap(_segment, in_axes=(None, 0, None, None))(
+            gate.seed, count0 + js, params.manoeuvre_interval[0], params.manoeuvre_interval[1])  # (J,), (J, 2)
 
         def more(c):
             i, timer, count = c[0], c[5], c[6]

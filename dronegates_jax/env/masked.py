@@ -40,8 +40,9 @@ def masked_map(fn: Callable, mask: jax.Array, *args: jax.Array):
     returning a pytree of arrays. mask: bool, shape S (often () inside the
     per-env code). args: arrays of shape S + (their item shape); an argument
     the same for every element (a setting) is broadcast to S + item by the
-    caller (inside the per-env code S is (), so it passes as it is). Returns fn's outputs with S in front;
-    entries outside the mask are unspecified."""
+    caller (inside the per-env code S is (), so it passes as it is).
+    Returns fn's outputs with S in front; entries outside the mask are
+    unspecified."""
     return _kernel(fn)(mask, *args)
 
 
