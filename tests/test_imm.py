@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from filterpy.kalman import IMMEstimator, KalmanFilter
 
-from dronegates_jax.filters import imm
+from dronegates_jax.filters import imm, kalman
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -369,3 +369,17 @@ def test_the_filter_keeps_its_measurements_dtype_whatever_the_config_holds():
     assert imm.predict(state, 3, cfg).dtype == jnp.float32
     assert imm.prediction_table(cfg, 8, jnp.float32).dtype == jnp.float32
     assert imm.prediction_table(cfg.replace(prediction="frozen"), 8, jnp.float32).dtype == jnp.float32
+
+
+@pytest.mark.parametrize("n", [2, 4, 6])
+def test_symmetrize_pairs_is_symmetrize_bitwise(n):
+    """The pairs form (each off-diagonal pair summed once, mirrored) against
+    the whole (P + P') / 2, eager, on batches of unsymmetric matrices whose
+    entries span many binades, and once jitted."""
+    rng = np.random.default_rng(n)
+    P = (rng.standard_normal((3, 5, n, n)) * 10.0 ** rng.integers(-8, 4, (3, 5, n, n))).astype(np.float32)
+    full = np.asarray(kalman.symmetrize(jnp.asarray(P)))
+    for pairs in (kalman.symmetrize_pairs(jnp.asarray(P)), jax.jit(kalman.symmetrize_pairs)(P)):
+        np.testing.assert_array_equal(np.asarray(pairs), full)
+    assert not np.array_equal(full, P)  # the inputs were not symmetric already
+    np.testing.assert_array_equal(full, np.swapaxes(full, -1, -2))

@@ -109,11 +109,13 @@ def predicted_path(state: EnvState, params: EnvParams) -> jax.Array:
     return fold(imm.predict_path(state.filt, HORIZON_GRID, cfg), lo, hi)
 
 
-SEARCH_ROWS = 16
+SEARCH_ROWS = 4
 """Rows of the predicted path the exhaustive search of ``bisected_intercept``
 (where the path is not certified monotone) evaluates at once: the window of
-the default course (lateral reach 4.5 m / 0.1 m a step, + 2 rows) takes three
-such chunks, a wider one (a slower drone) more."""
+the default course (lateral reach 4.5 m / 0.1 m a step, + 2 rows) takes twelve
+such chunks, a wider one (a slower drone) more. The rows evaluated in all are
+the window's whatever the chunk; a narrow chunk keeps the loop's body, which
+the step carries whether or not the search runs, small."""
 
 BISECTION_STEPS = 7
 """Halvings of ``bisected_intercept``: 2^7 = HORIZON_GRID rows, the widest window."""

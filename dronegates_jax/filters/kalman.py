@@ -28,6 +28,17 @@ def symmetrize(P: jax.Array) -> jax.Array:
     return 0.5 * (P + jnp.swapaxes(P, -1, -2))
 
 
+def symmetrize_pairs(P: jax.Array) -> jax.Array:
+    """``symmetrize``'s values (bitwise: a float sum commutes), each pair
+    (i, j), (j, i) summed once and mirrored: n (n + 1) / 2 sums of (..., n, n)
+    instead of n^2."""
+    n = P.shape[-1]
+    upper = [0.5 * (P[..., i, i:] + P[..., i:, i]) for i in range(n)]  # row i from its diagonal on
+    rows = [jnp.concatenate([upper[j][..., i - j:i - j + 1] for j in range(i)] + [upper[i]], axis=-1)
+            for i in range(n)]
+    return jnp.stack(rows, axis=-2)
+
+
 def apply_F(X: jax.Array, F3: list[list], axis: int) -> jax.Array:
     """F X along ``axis`` (of size 2 len(F3[0])) without forming F: F = F3 kron
     I2 acts on the (position, velocity[, acceleration]) blocks of two entries
@@ -122,4 +133,7 @@ def condition_on(m: jax.Array, P: jax.Array, R: jax.Array, z: jax.Array):
     outer = lambda A, B: jnp.sum(A[:, :, None] * B[None, :, :], axis=1)  # noqa: E731  (6,2)x(2,6)
     A = P - outer(K, HP)  # (I - KH) P
     P_post = A - outer(A[:, :DIM_Z], K.T) + outer(K, outer(R, K.T))  # A (I - KH)' + K R K'
-    return m_post, symmetrize(P_post), log_likelihood(resid, L)
+    # The pairs form here only: in predict and S, which XLA fuses into each
+    # consumer of S, it moves where products are contracted into FMAs, and
+    # with them the last bit of the filter's state.
+    return m_post, symmetrize_pairs(P_post), log_likelihood(resid, L)
