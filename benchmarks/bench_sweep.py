@@ -1,6 +1,6 @@
 """The speed sweep's goals, as ratios to a reference run beside it: the
 default grid (6 x 6 cells x 1,024 episodes) as a whole eval.py process,
-cold <= 1.0 x and warm <= 0.5 x a Brax PPO point-mass run of 300k steps
+cold <= 0.8 x and warm <= 0.4 x a Brax PPO point-mass run of 300k steps
 (1,024 envs, whole process, ``benchmarks/point_mass_ppo.py``); evaluation throughput.
 
     python -m benchmarks.bench_sweep [--run runs/NAME]
@@ -111,7 +111,7 @@ def main(argv=None) -> None:
            "machine": machine(), "grid": f"{len(MULTS)} x {len(MULTS)}", "episodes_per_cell": args.episodes,
            "eval_py_cold": cold, "eval_py_warm": warm,
            "point_mass_ppo_process_s": {"before": ref_before, "after": ref_after, "mean": ref},
-           "goal": "eval.py --sweep speed whole process: cold <= 1.0 x, warm <= 0.5 x the point-mass PPO run",
+           "goal": "eval.py --sweep speed whole process: cold <= 0.8 x, warm <= 0.4 x the point-mass PPO run",
            **rates}
     path = save_json("bench_sweep", out)
     print(f"saved {path}")
