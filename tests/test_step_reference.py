@@ -18,9 +18,10 @@ is compared within one float32 spacing of the box's size per step of the
 crossing time (the drift grows with the steps rolled forward). The
 predicted centre is read row by row (``crossing.path_rows``: one dot
 product per row) where the reference took rows of one matrix product,
-which sums in another order: the slots that carry it (PREDICTED_GATE, the y, z of CROSSING_OFFSET, LATERAL_SHORTFALL)
-are compared within 1e-6 of the sum of the dot product's terms' sizes
-(the filter's state itself, bitwise), the crossing time still bitwise."""
+which sums in another order: the slots that carry it (PREDICTED_GATE,
+the y, z of CROSSING_OFFSET, LATERAL_SHORTFALL) are compared within 1e-6
+of the sum of the dot product's terms' sizes (the filter's state itself,
+bitwise), the crossing time still bitwise."""
 
 import jax
 import jax.numpy as jnp
